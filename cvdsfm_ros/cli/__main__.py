@@ -1,0 +1,7 @@
+"""Allow ``python -m cvdsfm_ros.cli``."""
+
+import sys
+
+from cvdsfm_ros.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""ROS-free core of cvdsfm_ros: nothing under this package imports rclpy."""

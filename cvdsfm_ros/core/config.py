@@ -1,0 +1,92 @@
+"""Helpers for the typed configuration dataclasses of every component.
+
+Each component owns one frozen dataclass with units in its field names. Fields may carry
+``metadata={'help': ..., 'min': ..., 'max': ..., 'choices': (...), 'read_only': bool}``;
+nodes turn those into ROS parameter descriptors and the README's parameter table is
+generated from them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Any, Dict, Mapping, Type, TypeVar
+
+import yaml
+
+C = TypeVar('C')
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type or out of range."""
+
+
+def field_type(cls: type, f: dataclasses.Field) -> type:
+    """Resolve a dataclass field's annotation to a runtime type."""
+    hints = typing.get_type_hints(cls)
+    return hints[f.name]
+
+
+def validate_value(cls: type, name: str, value: Any) -> Any:
+    """Check and coerce one value for field ``name`` of config class ``cls``."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        raise ConfigError(f'{cls.__name__} has no parameter {name!r}; known: {sorted(fields)}')
+    f = fields[name]
+    t = field_type(cls, f)
+    origin = typing.get_origin(t)
+    try:
+        if t is bool:
+            if not isinstance(value, bool):
+                raise TypeError('expected true or false')
+        elif t is int:
+            if isinstance(value, bool) or int(value) != value:
+                raise TypeError('expected an integer')
+            value = int(value)
+        elif t is float:
+            if isinstance(value, bool):
+                raise TypeError('expected a number')
+            value = float(value)
+        elif t is str:
+            if not isinstance(value, str):
+                raise TypeError('expected a string')
+        elif origin in (tuple, list):
+            item_t = typing.get_args(t)[0]
+            value = tuple(item_t(v) for v in value)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f'{cls.__name__}.{name} = {value!r}: {e}') from None
+    meta = f.metadata
+    lo, hi = meta.get('min'), meta.get('max')
+    if lo is not None and value < lo or hi is not None and value > hi:
+        raise ConfigError(f'{cls.__name__}.{name} = {value!r} outside [{lo}, {hi}]')
+    choices = meta.get('choices')
+    if choices is not None and value not in choices:
+        raise ConfigError(f'{cls.__name__}.{name} = {value!r} is not one of {list(choices)}')
+    return value
+
+
+def from_dict(cls: Type[C], values: Mapping[str, Any]) -> C:
+    """Build a config from a mapping, validating every given value."""
+    checked = {k: validate_value(cls, k, v) for k, v in values.items()}
+    return cls(**checked)
+
+
+def to_dict(config: Any) -> Dict[str, Any]:
+    """Return a config's fields as plain YAML-able values."""
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def load_yaml_section(path: Path | str, node_name: str) -> Dict[str, Any]:
+    """Read ``node_name: ros__parameters: {...}`` from a ROS 2 parameter YAML file."""
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f'cannot read parameter file {path}: {e}') from None
+    section = doc.get(node_name) or doc.get('/' + node_name) or doc.get('/**') or {}
+    return dict(section.get('ros__parameters', {}))

@@ -1,0 +1,153 @@
+"""Node-level configuration dataclasses (topics, queues, datum) of the graph's nodes.
+
+Algorithm settings live in the core's own config classes; a node declares both, the core's
+under a prefix (e.g. ``features.max_keypoints``). ``NODE_PARAMETERS`` lists, per node, the
+(prefix, dataclass) pairs it declares: the README's parameter tables are generated from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Tuple
+
+
+def _f(default, help: str, **meta):  # noqa: A002 - 'help' mirrors argparse
+    """Declare a config field with its help text and constraints."""
+    if isinstance(default, (list, tuple)):
+        return field(default=tuple(default), metadata={'help': help, **meta})
+    return field(default=default, metadata={'help': help, **meta})
+
+
+@dataclass(frozen=True)
+class DatumConfig:
+    """Origin of the map frame (ENU), shared by every node."""
+
+    lat_deg: float = _f(52.0907, 'datum latitude, WGS84 degrees', min=-90.0, max=90.0,
+                        read_only=True)
+    lon_deg: float = _f(5.1214, 'datum longitude, WGS84 degrees', min=-180.0, max=180.0,
+                        read_only=True)
+    alt_m: float = _f(0.0, 'datum ellipsoidal height, metres', min=-1000.0, max=10000.0,
+                      read_only=True)
+    map_frame: str = _f('map', 'frame id of the ENU map frame', read_only=True)
+
+
+@dataclass(frozen=True)
+class VehiclesConfig:
+    """Which vehicles feed the graph, and what kind of camera each one carries."""
+
+    names: Tuple[str, ...] = _f(('ground0', 'drone0'), 'vehicle namespaces', read_only=True)
+    kinds: Tuple[str, ...] = _f(('ground', 'aerial'), 'camera kind per vehicle',
+                                read_only=True)
+    image_topic: str = _f('image', 'image topic under each namespace (raw Image)')
+    compressed: bool = _f(False, 'subscribe to <image_topic>/compressed instead',
+                          read_only=True)
+    fix_topic: str = _f('fix', 'NavSatFix topic under each namespace')
+    camera_info_topic: str = _f('camera_info', 'CameraInfo topic under each namespace')
+
+    def __post_init__(self) -> None:
+        if len(self.names) != len(self.kinds):
+            raise ValueError('vehicles.names and vehicles.kinds must have the same length')
+        bad = [k for k in self.kinds if k not in ('ground', 'aerial')]
+        if bad:
+            raise ValueError(f'vehicles.kinds: {bad} not in (ground, aerial)')
+
+    def kind_of(self) -> Dict[str, str]:
+        """Map vehicle name -> camera kind."""
+        return dict(zip(self.names, self.kinds))
+
+
+@dataclass(frozen=True)
+class TileServerConfig:
+    """Parameters of the tile_server node."""
+
+    raster_path: str = _f('', 'georeferenced satellite raster (GeoTIFF), any CRS',
+                          read_only=True)
+    tile_width_px: int = _f(512, 'width of served tiles', min=16, max=8192)
+    tile_height_px: int = _f(512, 'height of served tiles', min=16, max=8192)
+    meters_per_pixel: float = _f(0.0, 'ground sampling of served tiles (0: the raster own)',
+                                 min=0.0, max=100.0)
+    tile_topic: str = _f('satellite/tile', 'latched topic of the tile around the datum')
+    service_name: str = _f('satellite/get_tile', 'service answering GetTile requests')
+
+
+@dataclass(frozen=True)
+class CrossViewNodeConfig:
+    """Parameters of the cross_view_prior node."""
+
+    raster_path: str = _f('', 'satellite raster read directly (empty: ask tile_server)',
+                          read_only=True)
+    tile_service: str = _f('satellite/get_tile', 'GetTile service of the tile_server')
+    prior_topic: str = _f('cross_view/prior', 'output CrossViewPrior topic')
+    search_radius_m: float = _f(60.0, 'tile half-size used when no GPS sigma is known',
+                                min=5.0, max=5000.0)
+    queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
+                         min=1, max=1000)
+
+
+@dataclass(frozen=True)
+class FeatureMatcherNodeConfig:
+    """Parameters of the feature_matcher node."""
+
+    preset: str = _f('disk+lightglue', 'feature preset (extractor + matcher)', read_only=True,
+                     choices=('disk+lightglue', 'aliked+lightglue', 'sift+nn',
+                              'xfeat+lighterglue'))
+    features_topic: str = _f('features', 'output ImageFeatures topic')
+    matches_topic: str = _f('matches', 'output ImageMatches topic')
+    status_topic: str = _f('feature_matcher/status', 'output FrontendStatus topic')
+    queue_size: int = _f(8, 'frames waiting for extraction', min=1, max=1000)
+    drop_policy: str = _f('drop_oldest', 'what to drop when the queue is full',
+                          choices=('drop_oldest', 'drop_newest'))
+    status_period_s: float = _f(1.0, 'status publishing period', min=0.05, max=60.0)
+
+
+@dataclass(frozen=True)
+class MapperNodeConfig:
+    """Parameters of the mapper node."""
+
+    features_topic: str = _f('features', 'input ImageFeatures topic')
+    matches_topic: str = _f('matches', 'input ImageMatches topic')
+    prior_topic: str = _f('cross_view/prior', 'input CrossViewPrior topic')
+    camera_poses_topic: str = _f('localization/camera_poses', 'output CameraPose topic')
+    pose_topic: str = _f('localization/pose', 'per-vehicle PoseWithCovarianceStamped topic')
+    fix_out_topic: str = _f('localization/fix', 'per-vehicle NavSatFix of the camera')
+    path_topic: str = _f('localization/path', 'per-vehicle nav_msgs/Path topic')
+    points_topic: str = _f('map/points', 'latched PointCloud2 of the landmarks')
+    status_topic: str = _f('mapper/status', 'output MapperStatus topic')
+    points_period_s: float = _f(2.0, 'minimum period between point cloud updates',
+                                min=0.1, max=3600.0)
+    odom_frame: str = _f('', 'publish map->odom instead of map->camera when set')
+    earth_frame: str = _f('earth', 'frame id of the ECEF frame for the static datum TF')
+    save_dir: str = _f('', 'folder to save the map to (empty: never save)')
+    save_period_s: float = _f(0.0, 'periodic map saving (0: only on request / shutdown)',
+                              min=0.0, max=86400.0)
+    load_dir: str = _f('', 'map folder to load at start and continue from', read_only=True)
+
+
+@dataclass(frozen=True)
+class BagPlayerNodeConfig:
+    """Parameters of the bag_player node."""
+
+    bag_path: str = _f('', 'rosbag2 folder or .mcap / .db3 file', read_only=True)
+    rate: float = _f(1.0, 'playback speed factor', min=0.01, max=1000.0)
+    loop: bool = _f(False, 'restart at the end')
+    start_offset_s: float = _f(0.0, 'skip this much of the bag', min=0.0, max=1e9)
+    topics: Tuple[str, ...] = _f((), 'topics to play (empty: all)')
+    exclude: Tuple[str, ...] = _f((), 'topics not to play')
+    remap: Tuple[str, ...] = _f((), "remappings 'old:=new'")
+    clock: bool = _f(True, 'publish /clock for use_sim_time')
+    wait_for_subscribers_s: float = _f(0.0, 'wait this long for subscribers before playing',
+                                       min=0.0, max=600.0)
+
+
+def node_parameters() -> Dict[str, List[Tuple[str, type]]]:
+    """Per node, the (prefix, config class) pairs it declares, core configs included."""
+    out: Dict[str, List[Tuple[str, type]]] = {
+        'tile_server': [('', TileServerConfig), ('datum.', DatumConfig)],
+        'cross_view_prior': [('', CrossViewNodeConfig), ('datum.', DatumConfig),
+                             ('vehicles.', VehiclesConfig)],
+        'feature_matcher': [('', FeatureMatcherNodeConfig), ('vehicles.', VehiclesConfig)],
+        'mapper': [('', MapperNodeConfig), ('datum.', DatumConfig),
+                   ('vehicles.', VehiclesConfig)],
+        'bag_player': [('', BagPlayerNodeConfig)],
+    }
+    return out

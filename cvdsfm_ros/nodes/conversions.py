@@ -1,0 +1,39 @@
+"""Conversions between ROS messages and the core's numpy records (no algorithm here)."""
+
+from __future__ import annotations
+
+import array
+from typing import Any, Optional
+
+import numpy as np
+
+from cvdsfm_ros.core.types import Intrinsics
+
+
+def image_to_msg(image: np.ndarray, stamp: Any, frame_id: str) -> Any:
+    """Pack an HxW or HxWx3 uint8 array into sensor_msgs/Image (mono8 / rgb8)."""
+    from sensor_msgs.msg import Image
+    img = np.ascontiguousarray(image)
+    msg = Image()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(img.shape[0]), int(img.shape[1])
+    msg.encoding = 'rgb8' if img.ndim == 3 else 'mono8'
+    msg.step = int(img.strides[0])
+    # array.array is ~100x faster to assign than a numpy array (see rclpy's setter checks).
+    msg.data = array.array('B', img.tobytes())
+    return msg
+
+
+def camera_info_to_intrinsics(msg: Any) -> Optional[Intrinsics]:
+    """Intrinsics from a CameraInfo, or None when it carries no calibration (K all zero)."""
+    k = np.asarray(msg.k, float).reshape(3, 3)
+    if k[0, 0] <= 0.0 or k[1, 1] <= 0.0:
+        return None
+    return Intrinsics(int(msg.width), int(msg.height), float(k[0, 0]), float(k[1, 1]),
+                      float(k[0, 2]), float(k[1, 2]))
+
+
+def covariance3_to_list(cov: np.ndarray) -> list:
+    """Row-major list of a 3x3 covariance."""
+    return [float(v) for v in np.asarray(cov, float).reshape(9)]

@@ -1,0 +1,206 @@
+"""feature_matcher: extracts features of every vehicle's images and matches them to earlier ones.
+
+Images come from ``/<vehicle>/<image_topic>`` (Image, or CompressedImage when configured).
+Candidate pairs for a new image are chosen by position (GPS / cross-view prior) and viewing
+direction, at most k per image; matches are verified geometrically before they are published,
+with their inlier count, because the mapper's prior weights depend on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+from rclpy.node import Node
+
+from cvdsfm_ros.core.geodesy import Datum, LocalFrame
+from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, image_id,
+                                     run_node, stamp_to_ns, vehicle_topic)
+from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
+from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
+from cvdsfm_ros.nodes.worker import BoundedWorker
+
+_GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
+
+
+@dataclasses.dataclass
+class _Seen:
+    """What the node keeps of an earlier image for pair selection and matching."""
+
+    image_id: str
+    vehicle: str
+    features: Any
+    K: Optional[np.ndarray]  # noqa: N815
+    position_m: Optional[np.ndarray]
+
+
+class FeatureMatcher(Node):
+    """Extract, select pairs, match, verify, publish."""
+
+    def __init__(self) -> None:
+        super().__init__('feature_matcher')
+        self.cfg = declare_config(self, FeatureMatcherNodeConfig)
+        self.vehicles = declare_config(self, VehiclesConfig, 'vehicles.')
+        self.datum = declare_config(self, DatumConfig, 'datum.')
+        self.frame = LocalFrame(Datum(self.datum.lat_deg, self.datum.lon_deg, self.datum.alt_m))
+        from cvdsfm_ros.msg import FrontendStatus, ImageFeatures, ImageMatches
+        self.features_pub = self.create_publisher(ImageFeatures, self.cfg.features_topic,
+                                                  RELIABLE_QOS)
+        self.matches_pub = self.create_publisher(ImageMatches, self.cfg.matches_topic,
+                                                 RELIABLE_QOS)
+        self.status_pub = self.create_publisher(FrontendStatus, self.cfg.status_topic,
+                                                RELIABLE_QOS)
+        self.pipeline = None
+        self.feature_cfg = None
+        self.lock = threading.Lock()
+        self.seen: List[_Seen] = []
+        self.intrinsics: Dict[str, Any] = {}
+        self.last_fix_enu: Dict[str, np.ndarray] = {}
+        self.rejected = 0
+        try:
+            from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
+            from cvdsfm_ros.core.features.config import PairConfig
+            self.feature_cfg = declare_config(self, FeatureConfig, 'features.')
+            self.pair_cfg = declare_config(self, PairConfig, 'pairs.')
+            self.pipeline = get_pipeline(self.cfg.preset, self.feature_cfg)
+        except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
+            self.pipeline = None
+            self.get_logger().error(f'feature front end unavailable ({e}): publishing nothing')
+        self.worker = BoundedWorker(self._process, self.cfg.queue_size, self.cfg.drop_policy,
+                                    on_error=self._on_error)
+        self._subscribe()
+        self.create_timer(self.cfg.status_period_s, self._publish_status)
+
+    def _subscribe(self) -> None:
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, NavSatFix
+        for vehicle in self.vehicles.names:
+            topic = vehicle_topic(vehicle, self.vehicles.image_topic)
+            if self.vehicles.compressed:
+                self.create_subscription(CompressedImage, topic + '/compressed',
+                                         lambda m, v=vehicle: self._on_image(v, m), SENSOR_QOS)
+            else:
+                self.create_subscription(Image, topic, lambda m, v=vehicle: self._on_image(v, m),
+                                         SENSOR_QOS)
+            self.create_subscription(
+                CameraInfo, vehicle_topic(vehicle, self.vehicles.camera_info_topic),
+                lambda m, v=vehicle: self._on_info(v, m), SENSOR_QOS)
+            self.create_subscription(
+                NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
+                lambda m, v=vehicle: self._on_fix(v, m), SENSOR_QOS)
+
+    def _on_info(self, vehicle: str, msg: Any) -> None:
+        self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
+
+    def _on_fix(self, vehicle: str, msg: Any) -> None:
+        if not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
+            return
+        e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
+        self.last_fix_enu[vehicle] = np.array([float(e), float(n), float(u)])
+
+    def _on_image(self, vehicle: str, msg: Any) -> None:
+        if self.pipeline is None:
+            return
+        self.worker.put((vehicle, msg, self.last_fix_enu.get(vehicle)))
+
+    def _on_error(self, item: Any, error: BaseException) -> None:
+        self.rejected += 1
+        vehicle, msg, _ = item
+        self.get_logger().warn(f'dropped image {image_id(vehicle, stamp_to_ns(msg.header.stamp))}'
+                               f': {error}')
+
+    def _decode(self, msg: Any) -> np.ndarray:
+        from cvdsfm_ros.core.features.imageio import decode_compressed, decode_ros_image
+        if hasattr(msg, 'encoding'):
+            return decode_ros_image(msg.encoding, msg.height, msg.width, msg.step,
+                                    bytes(msg.data))
+        return decode_compressed(bytes(msg.data), msg.format)
+
+    def _process(self, item: Any) -> None:
+        from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
+        from cvdsfm_ros.core.features.verify import verify_matches
+        vehicle, msg, position = item
+        image = self._decode(msg)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        iid = image_id(vehicle, stamp_ns)
+        feats = self.pipeline.extract(image)
+        intr = self.intrinsics.get(vehicle)
+        K = intr.K if intr is not None else None  # noqa: N806
+        self.features_pub.publish(self._features_msg(msg.header, iid, vehicle, feats))
+        with self.lock:
+            earlier = list(self.seen)
+        cands = [PairCandidate(s.image_id, s.position_m, None) for s in earlier]
+        chosen = select_pairs(PairCandidate(iid, position, None), cands,
+                              k_max=self.pair_cfg.k_max,
+                              max_distance_m=self.pair_cfg.max_distance_m,
+                              max_view_angle_deg=self.pair_cfg.max_view_angle_deg)
+        by_id = {s.image_id: s for s in earlier}
+        for other_id in chosen:
+            other = by_id[other_id]
+            m = self.pipeline.match(other.features, feats)
+            if len(m.indices) == 0:
+                continue
+            v = verify_matches(other.features.keypoints, feats.keypoints, m, K_a=other.K, K_b=K)
+            self.matches_pub.publish(self._matches_msg(msg.header, other_id, iid, m, v))
+        with self.lock:
+            self.seen.append(_Seen(iid, vehicle, feats, K, position))
+
+    def _features_msg(self, header: Any, iid: str, vehicle: str, feats: Any) -> Any:
+        from cvdsfm_ros.msg import ImageFeatures
+        out = ImageFeatures()
+        out.header = header
+        out.image_id = iid
+        out.vehicle = vehicle
+        out.extractor = feats.preset
+        out.image_width, out.image_height = (int(v) for v in feats.image_size)
+        out.keypoints = np.asarray(feats.keypoints, np.float32).reshape(-1).tolist()
+        out.scores = np.asarray(feats.scores, np.float32).tolist()
+        desc = np.ascontiguousarray(feats.descriptors)
+        out.descriptor_dim = int(desc.shape[1]) if desc.ndim == 2 else 0
+        out.descriptor_dtype = str(desc.dtype)
+        out.descriptors = desc.tobytes()
+        return out
+
+    def _matches_msg(self, header: Any, id_a: str, id_b: str, m: Any, v: Any) -> Any:
+        from cvdsfm_ros.msg import ImageMatches
+        out = ImageMatches()
+        out.header = header
+        out.image_id_a, out.image_id_b = id_a, id_b
+        out.matcher = self.cfg.preset
+        idx = np.asarray(m.indices, np.int64).reshape(-1, 2)
+        out.indices_a = idx[:, 0].astype(np.uint32).tolist()
+        out.indices_b = idx[:, 1].astype(np.uint32).tolist()
+        out.scores = np.asarray(m.scores, np.float32).tolist()
+        out.inliers = [bool(b) for b in v.inliers]
+        out.num_inliers = int(v.num_inliers)
+        out.geometry_type = _GEOMETRY.get(v.geometry_type, 0)
+        if v.matrix is not None:
+            out.geometry = [float(x) for x in np.asarray(v.matrix, float).reshape(9)]
+        return out
+
+    def _publish_status(self) -> None:
+        from cvdsfm_ros.msg import FrontendStatus
+        s = FrontendStatus()
+        s.header.stamp = self.get_clock().now().to_msg()
+        s.preset = self.cfg.preset if self.pipeline is not None else 'not_built'
+        w = self.worker
+        s.frames_received, s.frames_processed = w.received, w.processed
+        s.frames_dropped, s.frames_rejected = w.dropped, self.rejected
+        s.queue_depth, s.queue_capacity = w.depth(), w.capacity
+        s.drop_policy = w.drop_policy
+        s.median_frame_s = float(w.median_duration_s())
+        self.status_pub.publish(s)
+
+    def close(self) -> None:
+        """Stop the worker thread."""
+        self.worker.stop()
+
+
+def main(args: Optional[list] = None) -> int:
+    """Run the feature_matcher node."""
+    return run_node(FeatureMatcher, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,20 @@
+# Periodic status of the mapper.
+
+# stamp: when the status was made.
+std_msgs/Header header
+# Images received, registered by reprojection, placed from priors only, rejected, waiting.
+uint32 images_received
+uint32 images_registered
+uint32 images_prior_only
+uint32 images_rejected
+uint32 images_waiting
+# Landmarks in the map.
+uint32 landmarks
+# Mean reprojection error of all observations, pixels (NaN before the first map).
+float64 mean_reprojection_error_px
+# Wall time of the last optimizer update, seconds.
+float64 last_update_s
+# One word: "waiting", "initializing", "mapping", "degraded" or "not_built".
+string state
+# Human-readable detail of the state.
+string message

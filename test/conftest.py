@@ -1,0 +1,34 @@
+"""Test set-up: DDS traffic stays on this host, each run gets its own domain id."""
+
+import os
+import random
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / 'shared' / 'data'
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(101, 200)))
+os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(REPO / 'config' / 'fastdds.xml'))
+os.environ.setdefault('MPLBACKEND', 'Agg')
+os.environ.setdefault('OMP_NUM_THREADS', '2')
+
+
+def shared_data(name: str) -> Path:
+    """Path of a real data set, or skip the test saying why."""
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f'real data set {name} not available ({path} is absent: it ships beside the '
+                    'project checkout, not inside it)')
+    return path
+
+
+def child_env(**extra: str) -> dict:
+    """Environment for subprocesses of a test: same domain, localhost only, source tree first."""
+    env = dict(os.environ)
+    paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    env['PYTHONPATH'] = os.pathsep.join([str(REPO)] + paths)
+    env.update(extra)
+    return env
