@@ -27,6 +27,7 @@ install: $(INSTALL_STAMP)
 
 $(INSTALL_STAMP): $(DEPS_STAMP) CMakeLists.txt package.xml setup.py setup.cfg $(SOURCES)
 	@# The rosidl interfaces, generated and installed into the venv prefix by CMake ...
+	@mkdir -p $(BUILD)
 	cmake -S . -B $(BUILD) -G Ninja -DCMAKE_INSTALL_PREFIX=$(abspath $(VENV)) \
 	  -DPython3_EXECUTABLE=$(abspath $(PY)) -DBUILD_TESTING=OFF \
 	  -DCVDSFM_INSTALL_PYTHON_PACKAGE=OFF > $(BUILD).log 2>&1 || (cat $(BUILD).log; exit 1)
