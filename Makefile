@@ -33,6 +33,9 @@ $(INSTALL_STAMP): $(DEPS_STAMP) CMakeLists.txt package.xml setup.py setup.cfg $(
 	  -DCVDSFM_INSTALL_PYTHON_PACKAGE=OFF > $(BUILD).log 2>&1 || (cat $(BUILD).log; exit 1)
 	cmake --build $(BUILD) >> $(BUILD).log 2>&1 || (tail -50 $(BUILD).log; exit 1)
 	cmake --install $(BUILD) >> $(BUILD).log 2>&1 || (tail -50 $(BUILD).log; exit 1)
+	@# rosidl registers the generated code as an egg; pip would take it for an older install of
+	@# this package and delete the generated modules. Drop that record, keep the files.
+	rm -rf $(VENV)/lib/python*/site-packages/cvdsfm_ros-*.egg-info
 	@# ... and the Python package with its console scripts, merged into the same package.
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation .
 	@touch $@

@@ -1,0 +1,105 @@
+"""rosbag2 output of a synthetic world (rosbags library, MCAP and sqlite3 storage).
+
+Per vehicle namespace ``/<vehicle>``: ``image`` (sensor_msgs/Image rgb8) or
+``image/compressed`` (sensor_msgs/CompressedImage, png), ``camera_info`` and ``fix``
+(sensor_msgs/NavSatFix, ENU diagonal covariance in m^2). Messages are written in stamp order as
+frames arrive; header stamps are the frames' stamps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Tuple
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from cvdsfm_ros.core.types import Intrinsics
+
+BAG_VERSION = 9
+STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+IMAGE_T = 'sensor_msgs/msg/Image'
+COMPRESSED_T = 'sensor_msgs/msg/CompressedImage'
+INFO_T = 'sensor_msgs/msg/CameraInfo'
+FIX_T = 'sensor_msgs/msg/NavSatFix'
+
+
+def camera_frame_id(vehicle: str) -> str:
+    """TF frame of a vehicle's camera (optical convention)."""
+    return f'{vehicle}_camera_optical'
+
+
+class BagWriter:
+    """Write frames of several vehicles into one rosbag2 (use as a context manager)."""
+
+    def __init__(self, path: Path | str, storage: str, compressed: bool = False) -> None:
+        if storage not in STORAGES:
+            raise ValueError(f'unknown bag storage {storage!r}; known: {sorted(STORAGES)}')
+        self.ts = get_typestore(Stores.ROS2_JAZZY)
+        self.compressed = compressed
+        self._writer = Writer(Path(path), version=BAG_VERSION, storage_plugin=STORAGES[storage])
+        self._conns: Dict[Tuple[str, str], object] = {}
+
+    def __enter__(self) -> 'BagWriter':
+        """Open the bag."""
+        self._writer.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Close the bag (writes its metadata)."""
+        self._writer.close()
+
+    def _conn(self, topic: str, msgtype: str):
+        """Return the connection of a topic, created on first use."""
+        key = (topic, msgtype)
+        if key not in self._conns:
+            self._conns[key] = self._writer.add_connection(topic, msgtype, typestore=self.ts)
+        return self._conns[key]
+
+    def _header(self, stamp_ns: int, frame_id: str):
+        """Build a std_msgs/Header."""
+        t = self.ts.types
+        stamp = t['builtin_interfaces/msg/Time'](sec=int(stamp_ns // 1_000_000_000),
+                                                 nanosec=int(stamp_ns % 1_000_000_000))
+        return t['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
+
+    def _write(self, topic: str, msgtype: str, stamp_ns: int, msg) -> None:
+        """Serialize and write one message."""
+        self._writer.write(self._conn(topic, msgtype), stamp_ns,
+                           self.ts.serialize_cdr(msg, msgtype))
+
+    def write_frame(self, vehicle: str, stamp_ns: int, intrinsics: Intrinsics,
+                    rgb: np.ndarray, png: bytes, lla: Tuple[float, float, float],
+                    sigma_h_m: float, sigma_v_m: float) -> None:
+        """Write a frame's image, camera info and GNSS fix at its stamp."""
+        t = self.ts.types
+        ns = f'/{vehicle}'
+        header = self._header(stamp_ns, camera_frame_id(vehicle))
+        h, w = rgb.shape[:2]
+        if self.compressed:
+            msg = t[COMPRESSED_T](header=header, format='rgb8; png compressed bgr8',
+                                  data=np.frombuffer(png, np.uint8))
+            self._write(f'{ns}/image/compressed', COMPRESSED_T, stamp_ns, msg)
+        else:
+            msg = t[IMAGE_T](header=header, height=h, width=w, encoding='rgb8', is_bigendian=0,
+                             step=3 * w, data=np.ascontiguousarray(rgb).reshape(-1))
+            self._write(f'{ns}/image', IMAGE_T, stamp_ns, msg)
+        k = intrinsics.K
+        p = np.zeros((3, 4))
+        p[:, :3] = k
+        roi = t['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
+                                                    do_rectify=False)
+        info = t[INFO_T](header=header, height=h, width=w, distortion_model='plumb_bob',
+                         d=np.zeros(5), k=k.reshape(-1), r=np.eye(3).reshape(-1),
+                         p=p.reshape(-1), binning_x=0, binning_y=0, roi=roi)
+        self._write(f'{ns}/camera_info', INFO_T, stamp_ns, info)
+        fix_t = t[FIX_T]
+        status = t['sensor_msgs/msg/NavSatStatus'](
+            status=t['sensor_msgs/msg/NavSatStatus'].STATUS_FIX,
+            service=t['sensor_msgs/msg/NavSatStatus'].SERVICE_GPS)
+        cov = np.diag([sigma_h_m ** 2, sigma_h_m ** 2, sigma_v_m ** 2]).reshape(-1)
+        fix = fix_t(header=header, status=status, latitude=float(lla[0]),
+                    longitude=float(lla[1]), altitude=float(lla[2]), position_covariance=cov,
+                    position_covariance_type=fix_t.COVARIANCE_TYPE_DIAGONAL_KNOWN)
+        self._write(f'{ns}/fix', FIX_T, stamp_ns, fix)
