@@ -8,25 +8,22 @@ goes out on /clock so nodes with ``use_sim_time`` follow the bag.
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Type, TypeVar
+from typing import Any, Dict, List, Optional, TypeVar
 
 import rclpy
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from cvdsfm_ros.core.bag import (BagError, BagReader, PlaybackStats, PlayConfig, Schedule,
                                  format_progress, make_topic_filter, parse_remaps, play)
-from cvdsfm_ros.core.config import ConfigError, validate_value
-from cvdsfm_ros.nodes.common import descriptor_for
+from cvdsfm_ros.core.config import ConfigError
+from cvdsfm_ros.nodes.common import declare_config
 from cvdsfm_ros.nodes.configs import BagPlayerNodeConfig
 
 C = TypeVar('C')
@@ -54,31 +51,6 @@ class BagPlayerOptions:
     progress: bool = _f(False, 'print a progress line on stderr')
 
 
-def declare_fixed_config(node: Node, cls: Type[C]) -> C:
-    """Declare one read-at-start ROS parameter per field of ``cls`` and return the config.
-
-    Like ``common.declare_config`` without live updates (playback reads its settings once),
-    and an array parameter whose default is empty may be left unset.
-    """
-    values: Dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        default = f.default
-        desc = descriptor_for(cls, f)
-        if isinstance(default, tuple):
-            # An empty list does not tell ROS its element type: declare the type instead.
-            default = list(default) if default else Parameter.Type(desc.type)
-        node.declare_parameter(f.name, default, desc)
-        try:
-            value = node.get_parameter(f.name).value
-        except ParameterUninitializedException:
-            value = ()
-        try:
-            values[f.name] = validate_value(cls, f.name, value)
-        except ConfigError as e:
-            raise ConfigError(f'parameter {f.name}: {e}') from None
-    return cls(**values)
-
-
 def resolve_msg_class(msgtype: str) -> Any:
     """Return the Python class of ``'pkg/msg/Type'``; raise ImportError when unavailable."""
     parts = msgtype.split('/')
@@ -102,8 +74,8 @@ class BagPlayer(Node):
         """
         super().__init__('bag_player', **kwargs)
         self._log_errors = log_errors
-        self.config = declare_fixed_config(self, BagPlayerNodeConfig)
-        self.options = declare_fixed_config(self, BagPlayerOptions)
+        self.config = declare_config(self, BagPlayerNodeConfig)
+        self.options = declare_config(self, BagPlayerOptions)
         cfg, opt = self.config, self.options
         if not cfg.bag_path:
             raise ConfigError('parameter bag_path is empty: name the bag to play')

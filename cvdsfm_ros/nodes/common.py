@@ -9,6 +9,7 @@ from typing import Any, Callable, Dict, List, Optional, Type, TypeVar
 import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -89,8 +90,11 @@ def declare_config(node: Node, cls: Type[C], prefix: str = '',
         node.declare_parameter(pname, default, desc)
     values = {}
     for pname, fname in names.items():
-        value = node.get_parameter(pname).value
-        if value is None:  # an array declared empty
+        try:
+            value = node.get_parameter(pname).value
+        except ParameterUninitializedException:  # an array declared empty
+            value = None
+        if value is None:
             value = ()
         try:
             values[fname] = validate_value(cls, fname, value)

@@ -7,6 +7,7 @@ under a prefix (e.g. ``features.max_keypoints``). ``NODE_PARAMETERS`` lists, per
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
 from typing import Dict, List, Tuple
 
@@ -139,8 +140,17 @@ class BagPlayerNodeConfig:
                                        min=0.0, max=600.0)
 
 
+# Core configs that nodes declare under a prefix: (prefix, module, class name).
+CORE_CONFIGS = {
+    'feature_matcher': [('features.', 'cvdsfm_ros.core.features.config', 'FeatureConfig'),
+                        ('pairs.', 'cvdsfm_ros.core.features.config', 'PairConfig')],
+    'cross_view_prior': [('crossview.', 'cvdsfm_ros.core.crossview', 'CrossViewConfig')],
+    'mapper': [('mapping.', 'cvdsfm_ros.core.mapping', 'MapperConfig')],
+}
+
+
 def node_parameters() -> Dict[str, List[Tuple[str, type]]]:
-    """Per node, the (prefix, config class) pairs it declares, core configs included."""
+    """Return per node the (prefix, config class) pairs it declares, core configs included."""
     out: Dict[str, List[Tuple[str, type]]] = {
         'tile_server': [('', TileServerConfig), ('datum.', DatumConfig)],
         'cross_view_prior': [('', CrossViewNodeConfig), ('datum.', DatumConfig),
@@ -150,4 +160,13 @@ def node_parameters() -> Dict[str, List[Tuple[str, type]]]:
                    ('vehicles.', VehiclesConfig)],
         'bag_player': [('', BagPlayerNodeConfig)],
     }
+    from cvdsfm_ros.nodes.bag_player import BagPlayerOptions  # it lives with its node
+    out['bag_player'].append(('', BagPlayerOptions))
+    for node, entries in CORE_CONFIGS.items():
+        for prefix, module, name in entries:
+            try:
+                cls = getattr(importlib.import_module(module), name)
+            except (ImportError, AttributeError):
+                continue  # that part of the core is not installed
+            out[node].append((prefix, cls))
     return out

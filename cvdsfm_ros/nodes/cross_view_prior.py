@@ -46,6 +46,8 @@ class CrossViewPriorNode(Node):
         self.worker = BoundedWorker(self._process, self.cfg.queue_size, 'drop_oldest',
                                     on_error=self._on_error)
         self._subscribe()
+        self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, tiles from '
+                               f'{self.cfg.raster_path or self.cfg.tile_service}')
 
     def _load_core(self) -> None:
         try:

@@ -72,6 +72,8 @@ class FeatureMatcher(Node):
                                     on_error=self._on_error)
         self._subscribe()
         self.create_timer(self.cfg.status_period_s, self._publish_status)
+        self.get_logger().info(f'ready: preset {self.cfg.preset}, vehicles '
+                               f'{", ".join(self.vehicles.names)}')
 
     def _subscribe(self) -> None:
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image, NavSatFix

@@ -88,6 +88,8 @@ class MapperNode(Node):
         self.create_timer(1.0, self._publish_status)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
             self.create_timer(self.cfg.save_period_s, self.save)
+        self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, datum '
+                               f'{self.datum.lat_deg:.6f}, {self.datum.lon_deg:.6f}')
 
     # --- inputs ---------------------------------------------------------------------------
     def _on_features(self, msg: Any) -> None:
@@ -146,7 +148,7 @@ class MapperNode(Node):
         with self.lock:
             self.dirty = False
             try:
-                changed = self.mapper.step()
+                changed = self.mapper.step().changed
             except Exception as e:  # noqa: BLE001 - the node never dies on data
                 self.get_logger().error(f'mapper step failed: {e}')
                 return
