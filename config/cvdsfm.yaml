@@ -19,7 +19,7 @@ cross_view_prior:
   ros__parameters:
     vehicles.names: [ground0, drone0]
     vehicles.kinds: [ground, aerial]
-    search_radius_m: 60.0
+    search_radius_m: 150.0
     queue_size: 4
 
 feature_matcher:

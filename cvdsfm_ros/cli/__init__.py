@@ -15,6 +15,7 @@ from typing import List, Optional
 
 # subcommand -> module under cvdsfm_ros.cli
 COMMANDS = {
+    'demo': 'demo',
     'launch': 'launch',
     'play': 'play',
     'record': 'record',
@@ -28,6 +29,7 @@ COMMANDS = {
 
 # One-line help, kept here so that `cvdsfm --help` imports nothing heavy.
 HELP = {
+    'demo': 'the main job end to end on a synthetic world, through the node graph',
     'launch': 'start every node of the graph as its own process',
     'play': 'replay a rosbag2 (sqlite3 or MCAP) into live topics',
     'record': 'record topics to an MCAP bag',

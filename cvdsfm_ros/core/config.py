@@ -57,11 +57,13 @@ def validate_value(cls: type, name: str, value: Any) -> Any:
     except (TypeError, ValueError) as e:
         raise ConfigError(f'{cls.__name__}.{name} = {value!r}: {e}') from None
     meta = f.metadata
+    items = value if isinstance(value, tuple) else (value,)  # ranges apply per element
     lo, hi = meta.get('min'), meta.get('max')
-    if lo is not None and value < lo or hi is not None and value > hi:
-        raise ConfigError(f'{cls.__name__}.{name} = {value!r} outside [{lo}, {hi}]')
+    for v in items:
+        if lo is not None and v < lo or hi is not None and v > hi:
+            raise ConfigError(f'{cls.__name__}.{name} = {value!r} outside [{lo}, {hi}]')
     choices = meta.get('choices')
-    if choices is not None and value not in choices:
+    if choices is not None and any(v not in choices for v in items):
         raise ConfigError(f'{cls.__name__}.{name} = {value!r} is not one of {list(choices)}')
     return value
 

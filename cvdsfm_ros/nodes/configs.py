@@ -79,10 +79,24 @@ class CrossViewNodeConfig:
                           read_only=True)
     tile_service: str = _f('satellite/get_tile', 'GetTile service of the tile_server')
     prior_topic: str = _f('cross_view/prior', 'output CrossViewPrior topic')
-    search_radius_m: float = _f(60.0, 'tile half-size used when no GPS sigma is known',
+    search_radius_m: float = _f(150.0, 'crop half-size searched when an image has no GPS',
                                 min=5.0, max=5000.0)
+    tile_half_size_min_m: float = _f(40.0, 'smallest crop half-size around the GPS position',
+                                     min=5.0, max=5000.0)
+    tile_gps_sigmas: float = _f(4.0, 'crop half-size grows by this many GPS sigmas',
+                                min=0.0, max=50.0)
+    service_m_per_px: float = _f(0.3, 'ground sampling asked of the tile_server',
+                                 min=0.01, max=100.0)
+    fix_wait_s: float = _f(0.5, 'wait this long for the fix of an image\'s instant',
+                           min=0.0, max=10.0)
+    fix_max_age_s: float = _f(1.0, 'a fix this close in time to an image is its GPS',
+                              min=0.0, max=60.0)
     queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
                          min=1, max=1000)
+    aerial_estimator: str = _f('aerial_homography', 'estimator for drone images',
+                               read_only=True, choices=('aerial_homography', 'learned'))
+    ground_estimator: str = _f('ground_bev_correlation', 'estimator for ground images',
+                               read_only=True, choices=('ground_bev_correlation', 'learned'))
 
 
 @dataclass(frozen=True)
@@ -122,6 +136,11 @@ class MapperNodeConfig:
     save_period_s: float = _f(0.0, 'periodic map saving (0: only on request / shutdown)',
                               min=0.0, max=86400.0)
     load_dir: str = _f('', 'map folder to load at start and continue from', read_only=True)
+    use_gps: bool = _f(True, 'use NavSatFix as a weak prior where no cross-view prior arrives')
+    prior_wait_s: float = _f(3.0, 'how long to wait for a cross-view prior before using GPS',
+                             min=0.0, max=600.0)
+    fix_max_age_s: float = _f(0.6, 'a fix this close in time to an image is its GPS',
+                              min=0.0, max=60.0)
 
 
 @dataclass(frozen=True)
@@ -144,7 +163,9 @@ class BagPlayerNodeConfig:
 CORE_CONFIGS = {
     'feature_matcher': [('features.', 'cvdsfm_ros.core.features.config', 'FeatureConfig'),
                         ('pairs.', 'cvdsfm_ros.core.features.config', 'PairConfig')],
-    'cross_view_prior': [('crossview.', 'cvdsfm_ros.core.crossview', 'CrossViewConfig')],
+    'cross_view_prior': [
+        ('crossview.aerial.', 'cvdsfm_ros.core.crossview.config', 'AerialConfig'),
+        ('crossview.ground.', 'cvdsfm_ros.core.crossview.config', 'GroundConfig')],
     'mapper': [('mapping.', 'cvdsfm_ros.core.mapping', 'MapperConfig')],
 }
 

@@ -37,3 +37,32 @@ def camera_info_to_intrinsics(msg: Any) -> Optional[Intrinsics]:
 def covariance3_to_list(cov: np.ndarray) -> list:
     """Row-major list of a 3x3 covariance."""
     return [float(v) for v in np.asarray(cov, float).reshape(9)]
+
+
+def tile_image_to_msg(tile: Any, stamp: Any, frame_id: str) -> Any:
+    """Pack a Tile's image as rgb8, or rgba8 with alpha = 0 where the raster has no data."""
+    if tile.mask is not None and not np.all(tile.mask):
+        rgba = np.dstack([tile.image, np.where(tile.mask, 255, 0).astype(np.uint8)])
+        msg = image_to_msg(rgba, stamp, frame_id)
+        msg.encoding = 'rgba8'
+        return msg
+    return image_to_msg(tile.image, stamp, frame_id)
+
+
+def tile_from_msg(msg: Any) -> Any:
+    """Rebuild the core's Tile from a SatelliteTile message."""
+    from cvdsfm_ros.core.tiles import Tile
+    img = msg.image
+    channels = {'rgb8': 3, 'rgba8': 4, 'mono8': 1}.get(img.encoding)
+    if channels is None:
+        raise ValueError(f'satellite tile encoding {img.encoding!r} is not rgb8/rgba8/mono8')
+    data = np.frombuffer(bytes(img.data), np.uint8).reshape(img.height, img.step)
+    pixels = data[:, :img.width * channels].reshape(img.height, img.width, channels)
+    if channels == 1:
+        rgb, mask = np.repeat(pixels, 3, axis=2), np.ones(pixels.shape[:2], bool)
+    else:
+        rgb = np.ascontiguousarray(pixels[..., :3])
+        mask = pixels[..., 3] > 0 if channels == 4 else np.ones(pixels.shape[:2], bool)
+    return Tile(image=rgb, mask=mask, crs=msg.crs, geotransform=tuple(msg.geotransform),
+                m_per_px=float(msg.meters_per_pixel),
+                center_enu_m=(float(msg.center_x_m), float(msg.center_y_m)))

@@ -8,18 +8,22 @@ when there is no confident estimate.
 
 from __future__ import annotations
 
+import collections
 import threading
+import time
 from typing import Any, Dict, Optional
 
 import numpy as np
 from rclpy.node import Node
 
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
+from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
 from cvdsfm_ros.core.types import Intrinsics
 from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, image_id,
                                      run_node, stamp_to_ns, vehicle_topic)
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
-from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics, covariance3_to_list
+from cvdsfm_ros.nodes.conversions import (camera_info_to_intrinsics, covariance3_to_list,
+                                          tile_from_msg)
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 
@@ -32,6 +36,9 @@ class CrossViewPriorNode(Node):
         self.datum = declare_config(self, DatumConfig, 'datum.')
         self.vehicles = declare_config(self, VehiclesConfig, 'vehicles.')
         self.frame = LocalFrame(Datum(self.datum.lat_deg, self.datum.lon_deg, self.datum.alt_m))
+        self.pipeline_cfg = PipelineConfig(tile_half_size_min_m=self.cfg.tile_half_size_min_m,
+                                           tile_gps_sigmas=self.cfg.tile_gps_sigmas,
+                                           whole_tile_half_size_m=self.cfg.search_radius_m)
         from cvdsfm_ros.msg import CrossViewPrior
         from cvdsfm_ros.srv import GetTile
         self.prior_pub = self.create_publisher(CrossViewPrior, self.cfg.prior_topic,
@@ -39,7 +46,9 @@ class CrossViewPriorNode(Node):
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
         self.intrinsics: Dict[str, Optional[Intrinsics]] = {}
-        self.fix: Dict[str, Any] = {}
+        self.fixes: Dict[str, collections.deque] = {v: collections.deque(maxlen=200)
+                                                    for v in self.vehicles.names}
+        self.fix_lock = threading.Condition()
         self.raster = None
         self.estimators: Dict[str, Any] = {}
         self._load_core()
@@ -51,11 +60,13 @@ class CrossViewPriorNode(Node):
 
     def _load_core(self) -> None:
         try:
-            from cvdsfm_ros.core.crossview import CrossViewConfig, get_estimator
-            self.cv_cfg = declare_config(self, CrossViewConfig, 'crossview.')
+            from cvdsfm_ros.core.crossview import get_estimator
+            from cvdsfm_ros.core.crossview.config import AerialConfig, GroundConfig
+            aerial = declare_config(self, AerialConfig, 'crossview.aerial.')
+            ground = declare_config(self, GroundConfig, 'crossview.ground.')
             self.estimators = {
-                'aerial': get_estimator(self.cv_cfg.aerial_estimator, self.cv_cfg),
-                'ground': get_estimator(self.cv_cfg.ground_estimator, self.cv_cfg),
+                'aerial': get_estimator(self.cfg.aerial_estimator, aerial),
+                'ground': get_estimator(self.cfg.ground_estimator, ground),
             }
             if self.cfg.raster_path:
                 from cvdsfm_ros.core.tiles import GeoRaster
@@ -81,29 +92,58 @@ class CrossViewPriorNode(Node):
                 SENSOR_QOS)
             self.create_subscription(
                 NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
-                lambda m, v=vehicle: self.fix.__setitem__(v, m), SENSOR_QOS)
+                lambda m, v=vehicle: self._on_fix(v, m), SENSOR_QOS)
 
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if not self.estimators:
             return
-        self.worker.put((vehicle, msg, self.fix.get(vehicle)))
+        self.worker.put((vehicle, msg))
+
+    def _on_fix(self, vehicle: str, msg: Any) -> None:
+        if not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
+            return
+        e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
+        var = float(max(msg.position_covariance[0], msg.position_covariance[4]))
+        with self.fix_lock:
+            self.fixes[vehicle].append((stamp_to_ns(msg.header.stamp),
+                                        np.array([float(e), float(n)]),
+                                        float(np.sqrt(var)) if var > 0 else None, float(u)))
+            self.fix_lock.notify_all()
+
+    def _fix_for(self, vehicle: str, stamp_ns: int) -> Optional[tuple]:
+        """Return (xy, sigma, up) of the fix nearest the image's stamp.
+
+        Waits (on the worker thread) up to fix_wait_s for a fix at or after the stamp, since a
+        vehicle's fix and image of the same instant may arrive in either order.
+        """
+        deadline = time.monotonic() + self.cfg.fix_wait_s
+        with self.fix_lock:
+            while (not self.fixes[vehicle] or self.fixes[vehicle][-1][0] < stamp_ns) and \
+                    time.monotonic() < deadline:
+                self.fix_lock.wait(0.05)
+            best = min(self.fixes[vehicle], key=lambda f: abs(f[0] - stamp_ns), default=None)
+        if best is None or abs(best[0] - stamp_ns) > self.cfg.fix_max_age_s * 1e9:
+            return None
+        return best[1], best[2], best[3]
 
     def _on_error(self, item: Any, error: BaseException) -> None:
-        vehicle, msg, _ = item
+        vehicle, msg = item
         self.get_logger().warn(
             f'dropped image {image_id(vehicle, stamp_to_ns(msg.header.stamp))}: {error}')
 
-    def _tile(self, x_m: float, y_m: float, half_size_m: float) -> Any:
-        """Return a crop around (x, y) from the local raster or the tile_server."""
+    def _tile(self, centre_xy: Optional[np.ndarray], sigma_m: Optional[float]) -> Any:
+        """Return the crop to search: from the local raster or from the tile_server."""
+        from cvdsfm_ros.core.pipeline import crop_for, crop_request
         if self.raster is not None:
-            mpp = self.raster.m_per_px
-            size = int(np.clip(2.0 * half_size_m / mpp, 64, 4096))
-            return self.raster.crop((x_m, y_m), size_px=(size, size))
-        from cvdsfm_ros.core.tiles import Tile
+            return crop_for(self.raster, centre_xy, sigma_m, self.pipeline_cfg)
         from cvdsfm_ros.srv import GetTile
         if not self.tile_client.wait_for_service(timeout_sec=5.0):
             raise RuntimeError(f'no tile service {self.cfg.tile_service}')
-        req = GetTile.Request(center_x_m=float(x_m), center_y_m=float(y_m))
+        centre, size = crop_request(centre_xy, sigma_m, self.cfg.service_m_per_px,
+                                    self.pipeline_cfg)
+        req = GetTile.Request(center_x_m=float(centre[0]), center_y_m=float(centre[1]),
+                              width_px=size, height_px=size,
+                              meters_per_pixel=self.cfg.service_m_per_px)
         done = threading.Event()
         future = self.tile_client.call_async(req)
         future.add_done_callback(lambda _: done.set())
@@ -112,32 +152,26 @@ class CrossViewPriorNode(Node):
         res = future.result()
         if not res.success:
             raise RuntimeError(f'tile_server: {res.message}')
-        return Tile.from_msg(res.tile, self.frame)
+        return tile_from_msg(res.tile)
 
     def _process(self, item: Any) -> None:
         from cvdsfm_ros.core.features.imageio import decode_compressed, decode_ros_image
         from cvdsfm_ros.msg import CrossViewPrior
-        vehicle, msg, fix = item
+        vehicle, msg = item
         kind = self.kinds.get(vehicle, 'ground')
         if hasattr(msg, 'encoding'):
             image = decode_ros_image(msg.encoding, msg.height, msg.width, msg.step,
                                      bytes(msg.data))
         else:
             image = decode_compressed(bytes(msg.data), msg.format)
-        h, w = image.shape[:2]
-        intr = self.intrinsics.get(vehicle) or Intrinsics.default_for(w, h)
         gps_xy, sigma, altitude = None, None, None
-        if fix is not None and np.isfinite([fix.latitude, fix.longitude]).all():
-            e, n, u = self.frame.lla_to_enu(fix.latitude, fix.longitude, fix.altitude)
-            gps_xy = np.array([float(e), float(n)])
-            var = float(max(fix.position_covariance[0], fix.position_covariance[4]))
-            sigma = float(np.sqrt(var)) if var > 0 else None
-            altitude = float(u) if kind == 'aerial' else None
-        centre = gps_xy if gps_xy is not None else np.zeros(2)
-        half = self.cfg.search_radius_m if sigma is None else max(40.0, 4.0 * sigma + 30.0)
-        tile = self._tile(centre[0], centre[1], half)
-        est = self.estimators[kind].estimate(image, intr, tile, kind, gps_xy_m=gps_xy,
-                                             gps_sigma_m=sigma, altitude_m=altitude)
+        fix = self._fix_for(vehicle, stamp_to_ns(msg.header.stamp))
+        if fix is not None:
+            gps_xy, sigma, altitude = fix
+            altitude = altitude if kind == 'aerial' else None
+        est = estimate_prior(self.estimators[kind], self._tile, image,
+                             self.intrinsics.get(vehicle), kind, gps_xy, sigma,
+                             altitude_m=altitude)
         out = CrossViewPrior()
         out.header.stamp = msg.header.stamp
         out.header.frame_id = self.datum.map_frame

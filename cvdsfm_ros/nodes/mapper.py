@@ -9,16 +9,19 @@ latched PointCloud2 of the landmarks and a MapperStatus.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 from rclpy.node import Node
 
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
-from cvdsfm_ros.nodes.common import (LATCHED_QOS, POSE_QOS, RELIABLE_QOS, declare_config,
-                                     ns_to_stamp, run_node, stamp_to_ns, vehicle_topic)
+from cvdsfm_ros.core.pipeline import attach_gps, gps_prior_observation
+from cvdsfm_ros.nodes.common import (LATCHED_QOS, POSE_QOS, RELIABLE_QOS, SENSOR_QOS,
+                                     declare_config, ns_to_stamp, run_node, stamp_to_ns,
+                                     vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
                                         static_datum_transform)
@@ -84,6 +87,13 @@ class MapperNode(Node):
                                  RELIABLE_QOS)
         self.create_subscription(CrossViewPrior, self.cfg.prior_topic, self._on_prior,
                                  RELIABLE_QOS)
+        self.fixes: Dict[str, collections.deque] = {v: collections.deque(maxlen=200)
+                                                    for v in self.vehicles.names}
+        self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
+        self.have_prior: set = set()
+        for v in self.vehicles.names:
+            self.create_subscription(NavSatFix, vehicle_topic(v, self.vehicles.fix_topic),
+                                     lambda m, v=v: self._on_fix(v, m), SENSOR_QOS)
         self.create_timer(0.2, self._step)
         self.create_timer(1.0, self._publish_status)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
@@ -111,6 +121,29 @@ class MapperNode(Node):
             self.vehicle_of[msg.image_id] = vehicle
             self.mapper.add_image(obs)
             self.dirty = True
+            if self.cfg.use_gps and msg.image_id not in self.have_prior:
+                gps, sigma = self._gps_of(vehicle, obs.stamp_ns)
+                prior = gps_prior_observation(msg.image_id, gps, sigma)
+                if prior is not None:
+                    self.gps_fallback[msg.image_id] = (time.monotonic() +
+                                                       self.cfg.prior_wait_s, prior)
+
+    def _on_fix(self, vehicle: str, msg: Any) -> None:
+        if not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
+            return
+        e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
+        var = float(max(msg.position_covariance[0], msg.position_covariance[4]))
+        sigma = float(np.sqrt(var)) if var > 0 else None
+        self.fixes[vehicle].append((stamp_to_ns(msg.header.stamp),
+                                    np.array([float(e), float(n), float(u)]), sigma))
+
+    def _gps_of(self, vehicle: str, stamp_ns: int) -> Tuple[Optional[np.ndarray], Any]:
+        """Return the fix nearest in time to an image (within fix_max_age_s), else None."""
+        best = min(self.fixes.get(vehicle, ()), key=lambda f: abs(f[0] - stamp_ns),
+                   default=None)
+        if best is None or abs(best[0] - stamp_ns) > self.cfg.fix_max_age_s * 1e9:
+            return None, None
+        return best[1], best[2]
 
     def _on_matches(self, msg: Any) -> None:
         if self.mapper is None:
@@ -135,15 +168,29 @@ class MapperNode(Node):
         if not np.isfinite(cov).all() or np.linalg.eigvalsh(cov).min() <= 0:
             self.get_logger().warn(f'dropped prior of {msg.image_id}: covariance not positive')
             return
+        prior = PriorObservation(image_id=msg.image_id, x_m=msg.x_m, y_m=msg.y_m,
+                                 yaw_rad=msg.yaw_rad, covariance=cov,
+                                 confidence=float(msg.confidence))
+        if self.cfg.use_gps:
+            attach_gps(prior, *self._gps_of(msg.vehicle, stamp_to_ns(msg.header.stamp)))
         with self.lock:
-            self.mapper.add_prior(PriorObservation(
-                image_id=msg.image_id, x_m=msg.x_m, y_m=msg.y_m, yaw_rad=msg.yaw_rad,
-                covariance=cov, confidence=float(msg.confidence)))
+            self.have_prior.add(msg.image_id)
+            self.gps_fallback.pop(msg.image_id, None)
+            self.mapper.add_prior(prior)
             self.dirty = True
 
     # --- optimization and outputs ---------------------------------------------------------
     def _step(self) -> None:
-        if self.mapper is None or not self.dirty:
+        if self.mapper is None:
+            return
+        now = time.monotonic()
+        with self.lock:
+            for iid, (deadline, prior) in list(self.gps_fallback.items()):
+                if now >= deadline:
+                    del self.gps_fallback[iid]
+                    self.mapper.add_prior(prior)
+                    self.dirty = True
+        if not self.dirty:
             return
         with self.lock:
             self.dirty = False

@@ -9,7 +9,7 @@ from rclpy.node import Node
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.nodes.common import LATCHED_QOS, declare_config, run_node
 from cvdsfm_ros.nodes.configs import DatumConfig, TileServerConfig
-from cvdsfm_ros.nodes.conversions import image_to_msg
+from cvdsfm_ros.nodes.conversions import tile_image_to_msg
 
 
 class TileServer(Node):
@@ -61,7 +61,7 @@ class TileServer(Node):
         stamp = self.get_clock().now().to_msg()
         msg.header.stamp = stamp
         msg.header.frame_id = self.datum_cfg.map_frame
-        msg.image = image_to_msg(tile.image, stamp, self.datum_cfg.map_frame)
+        msg.image = tile_image_to_msg(tile, stamp, self.datum_cfg.map_frame)
         msg.crs = str(tile.crs)
         msg.geotransform = [float(v) for v in tile.geotransform]
         msg.meters_per_pixel = float(tile.m_per_px)

@@ -1,0 +1,157 @@
+"""``cvdsfm demo``: the main job end to end on a synthetic world, through the running graph.
+
+Renders (or reuses) a small synthetic multi-altitude world, starts the node graph, replays the
+world's bag into it in real time, records the pose topic to MCAP, and at the end prints the
+evaluation table and writes the top-view plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import yaml
+
+from cvdsfm_ros.cli import CliError
+from cvdsfm_ros.launcher import GRAPH_NODES, Launcher
+from cvdsfm_ros.resources import ros_environment
+
+RECORDED = ['/localization/camera_poses', '/cross_view/prior', '/mapper/status',
+            '/feature_matcher/status']
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``cvdsfm demo``."""
+    parser.add_argument('--out', type=Path, default=Path('demo_out'),
+                        help='output folder (default: ./demo_out)')
+    parser.add_argument('--preset', default='tiny', help='synthetic world preset (default tiny)')
+    parser.add_argument('--seed', type=int, default=0, help='world seed')
+    parser.add_argument('--features', default='sift+nn',
+                        help='feature preset of the graph (default sift+nn: fastest on CPU)')
+    parser.add_argument('--rate', type=float, default=1.0, help='replay speed (1: real time)')
+    parser.add_argument('--settle', type=float, default=60.0,
+                        help='longest wait after the replay for the graph to finish, seconds')
+    parser.add_argument('--regenerate', action='store_true', help='render the world again')
+
+
+def _world(args: argparse.Namespace) -> Path:
+    world = args.out / f'world_{args.preset}_{args.seed}'
+    if (world / 'world.json').exists() and not args.regenerate:
+        print(f'[demo] reusing the synthetic world in {world}', flush=True)
+        return world
+    from cvdsfm_ros.core.synth.config import PRESETS
+    from cvdsfm_ros.core.synth.writer import generate
+    if args.preset not in PRESETS:
+        raise CliError(f'unknown preset {args.preset!r}; known: {sorted(PRESETS)}')
+    print(f'[demo] rendering the {args.preset!r} synthetic world into {world}', flush=True)
+    generate(world, PRESETS[args.preset], seed=args.seed, preset=args.preset, overwrite=True)
+    return world
+
+
+def _vehicles(world: Path) -> Dict[str, str]:
+    with open(world / 'frames.csv', newline='') as f:
+        return {r['vehicle']: r['kind'] for r in csv.DictReader(f)}
+
+
+def _params(world: Path, args: argparse.Namespace, path: Path) -> Path:
+    meta = json.loads((world / 'world.json').read_text())
+    vehicles = _vehicles(world)
+    datum = meta['datum']
+    common = {'datum.lat_deg': float(datum['lat_deg']), 'datum.lon_deg': float(datum['lon_deg']),
+              'datum.alt_m': float(datum['alt_m']),
+              'vehicles.names': list(vehicles), 'vehicles.kinds': list(vehicles.values())}
+    raster = str((world / meta.get('satellite', 'satellite.tif')).resolve())
+    doc = {
+        '/**': {'ros__parameters': common},
+        'tile_server': {'ros__parameters': {'raster_path': raster}},
+        'cross_view_prior': {'ros__parameters': {'raster_path': raster}},
+        'feature_matcher': {'ros__parameters': {'preset': args.features,
+                                                'drop_policy': 'drop_newest',
+                                                'queue_size': 1000}},
+        'mapper': {'ros__parameters': {'save_dir': str((args.out / 'map').resolve())}},
+    }
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def _cli(*words: str) -> List[str]:
+    return [sys.executable, '-m', 'cvdsfm_ros.cli', *words]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo."""
+    t0 = time.monotonic()
+    args.out.mkdir(parents=True, exist_ok=True)
+    world = _world(args)
+    params = _params(world, args, args.out / 'demo_params.yaml')
+    log_path = args.out / 'nodes.log'
+    recording = args.out / 'recording.mcap'
+    recording.unlink(missing_ok=True)
+    env = ros_environment()
+    print(f'[demo] starting the graph ({", ".join(GRAPH_NODES)}); node logs: {log_path}',
+          flush=True)
+    with open(log_path, 'w') as log:
+        launcher = Launcher(GRAPH_NODES, params, out=log)
+        launcher.start()
+        recorder = subprocess.Popen(_cli('record', str(recording), '--topics', *RECORDED),
+                                    env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            print('[demo] replaying the world bag in real time', flush=True)
+            play = subprocess.run(_cli('play', str(world / 'bag_mcap'), '--rate', str(args.rate),
+                                       '--wait-for-subscribers', '20', '--start-delay', '3'),
+                                  env=env)
+            if play.returncode != 0:
+                raise CliError(f'replay failed with status {play.returncode}')
+            dead = [p.name for p in launcher.procs if p.popen.poll() is not None]
+            if dead:
+                raise CliError(f'nodes died during the replay: {", ".join(dead)}; see {log_path}')
+            print(f'[demo] replay done; letting the graph finish (at most {args.settle:.0f} s)',
+                  flush=True)
+            _settle(recording, args.settle)
+        finally:
+            recorder.send_signal(2)
+            try:
+                recorder.wait(20)
+            except subprocess.TimeoutExpired:
+                recorder.kill()
+            launcher.stop()
+    return _report(world, recording, args.out, time.monotonic() - t0)
+
+
+def _settle(recording: Path, limit_s: float) -> None:
+    """Wait while the graph is still producing poses (the recording keeps growing)."""
+    last, still = -1, 0
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline and still < 8:
+        time.sleep(1.0)
+        size = recording.stat().st_size if recording.exists() else 0
+        still = still + 1 if size == last else 0
+        last = size
+
+
+def _report(world: Path, recording: Path, out: Path, seconds: float) -> int:
+    from cvdsfm_ros.core.dataset_io import load_dataset
+    from cvdsfm_ros.core.evalplot import plot_top_view
+    from cvdsfm_ros.core.evaluation import evaluate
+    from cvdsfm_ros.core.poses_io import PosesError, read_estimates
+    try:
+        estimates = read_estimates(recording)
+    except (PosesError, OSError) as e:
+        raise CliError(f'no poses were recorded ({e}); see {out / "nodes.log"}') from None
+    dataset = load_dataset(world)
+    report = evaluate(estimates, dataset)
+    (out / 'report.md').write_text(report.to_markdown())
+    (out / 'report.json').write_text(report.to_json())
+    plot = plot_top_view(report, dataset, out / 'demo_top_view.png',
+                         title='cvdsfm demo: estimates vs ground truth')
+    print(report.to_markdown(), end='')
+    print(f'[demo] {len(estimates)} poses from {len(dataset.frames)} images in {seconds:.0f} s')
+    print(f'[demo] outputs: {out / "report.md"}, {out / "report.json"}, {plot}, {recording}, '
+          f'{out / "map"}')
+    return 0

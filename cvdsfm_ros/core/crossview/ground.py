@@ -1,0 +1,231 @@
+"""Ground image -> satellite tile: bird's-eye view by ground-plane homography + dense NCC.
+
+The training-free counterpart of the geometry-guided idea of Shi et al. (ICCV 2023): for each
+yaw hypothesis within the heading uncertainty the ground image is projected onto the ground
+plane (camera height and pitch known) as a north-up bird's-eye view (BEV) at the tile's
+resolution, and its masked normalized cross-correlation (intensity and gradient magnitude)
+with the satellite tile is computed over the translation window given by the GPS sigma. The
+score volume becomes a distribution by a softmax with a temperature; its weighted moments
+give mean and covariance. A peak that is not distinct (best minus the best score elsewhere
+below a margin) gives "no confident estimate" rather than a wrong small covariance.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Optional, Tuple
+
+import cv2
+import numpy as np
+
+from cvdsfm_ros.core.crossview.config import GroundConfig
+from cvdsfm_ros.core.crossview.types import CrossViewEstimate, CrossViewError, wrap_angle
+from cvdsfm_ros.core.tiles import Tile
+from cvdsfm_ros.core.types import Intrinsics
+
+LOG = logging.getLogger(__name__)
+NAME = 'ground_bev_correlation'
+_EPS = 1e-6
+# Feature standard deviation below which a window counts as flat (grey levels).
+_MIN_STD = 0.5
+
+
+def ground_to_image(de_m: np.ndarray, dn_m: np.ndarray, yaw_rad: float, height_m: float,
+                    pitch_rad: float, intr: Intrinsics) -> Tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray]:
+    """Project ground points (ENU offsets from the camera) into the image: u, v, depth."""
+    fwd = de_m * math.cos(yaw_rad) + dn_m * math.sin(yaw_rad)
+    right = de_m * math.sin(yaw_rad) - dn_m * math.cos(yaw_rad)
+    down = np.full_like(fwd, height_m)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    xc = right
+    yc = down * cp - fwd * sp
+    zc = down * sp + fwd * cp
+    zs = np.where(zc > _EPS, zc, np.nan)
+    u = intr.fx_px * xc / zs + intr.cx_px
+    v = intr.fy_px * yc / zs + intr.cy_px
+    return u, v, zc
+
+
+def render_bev(image: np.ndarray, intr: Intrinsics, yaw_rad: float, height_m: float,
+               pitch_rad: float, m_per_px: float, range_m: float, near_m: float = 0.0):
+    """North-up BEV of a ground image around the camera (camera at the centre pixel).
+
+    Returns the BEV (same channels as ``image``) and its validity mask.
+    """
+    half = int(math.ceil(range_m / m_per_px))
+    n = 2 * half + 1
+    ax = (np.arange(n) - half) * m_per_px
+    de, dn = np.meshgrid(ax, -ax)
+    u, v, z = ground_to_image(de, dn, yaw_rad, height_m, pitch_rad, intr)
+    dist = np.hypot(de, dn)
+    fwd = de * math.cos(yaw_rad) + dn * math.sin(yaw_rad)
+    h, w = image.shape[:2]
+    ok = (np.isfinite(u) & (z > 0.1) & (dist <= range_m) & (fwd >= near_m)
+          & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))
+    mx = np.where(ok, u, -1).astype(np.float32)
+    my = np.where(ok, v, -1).astype(np.float32)
+    bev = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return bev, ok
+
+
+def _features(gray: np.ndarray, mask: np.ndarray, blur_px: float):
+    """Per-pixel feature channels (intensity, gradient magnitude) and an eroded mask."""
+    g = gray.astype(np.float32)
+    if blur_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_px)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.sqrt(gx * gx + gy * gy)
+    m = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    return [g, mag], m
+
+
+def masked_ncc(search: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Masked normalized cross-correlation of a template over every offset of a search image.
+
+    Sums over the mask are computed with cv2.matchTemplate (TM_CCORR, DFT-based).
+    """
+    m = mask.astype(np.float32)
+    n = max(float(m.sum()), 1.0)
+    t = templ.astype(np.float32) * m
+    st = float(t.sum())
+    stt = float((t * t).sum())
+    img = search.astype(np.float32)
+    s_it = cv2.matchTemplate(img, t, cv2.TM_CCORR)
+    s_i = cv2.matchTemplate(img, m, cv2.TM_CCORR)
+    s_ii = cv2.matchTemplate(img * img, m, cv2.TM_CCORR)
+    num = s_it - s_i * st / n
+    var_t = max(stt - st * st / n, _EPS)
+    var_i = s_ii - s_i * s_i / n
+    # Flat windows (no-data fill, padding) carry no evidence: score 0, not a blow-up.
+    flat = var_i < n * _MIN_STD ** 2
+    ncc = num / np.sqrt(var_t * np.maximum(var_i, _EPS))
+    ncc[flat] = 0.0
+    return np.clip(ncc, -1.0, 1.0)
+
+
+class GroundBevEstimator:
+    """Training-free ground-image estimator (BEV + dense correlation)."""
+
+    name = NAME
+
+    def __init__(self, config: Optional[GroundConfig] = None) -> None:
+        self.config = config or GroundConfig()
+
+    def estimate(self, image: np.ndarray, intrinsics: Optional[Intrinsics], tile: Tile,
+                 kind: str = 'ground', gps_xy_m=None, gps_sigma_m: Optional[float] = None,
+                 heading_rad: Optional[float] = None,
+                 heading_sigma_rad: Optional[float] = None,
+                 altitude_m: Optional[float] = None) -> CrossViewEstimate:
+        """Register a ground image against the tile; ``altitude_m`` = camera height."""
+        cfg = self.config
+        if image is None or image.ndim != 3 or image.shape[2] != 3:
+            raise CrossViewError('image must be HxWx3 RGB uint8')
+        h_img, w_img = image.shape[:2]
+        intr = intrinsics or Intrinsics.default_for(w_img, h_img)
+        cam_h = float(altitude_m) if altitude_m else cfg.camera_height_m
+        pitch = math.radians(cfg.pitch_deg)
+        s = tile.m_per_px
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        tile_gray = cv2.cvtColor(tile.image, cv2.COLOR_RGB2GRAY)
+        # Translation window in tile pixels.
+        half = int(math.ceil(cfg.bev_range_m / s))
+        if gps_xy_m is None:
+            center = np.array([(tile.size_px[0] - 1) / 2.0, (tile.size_px[1] - 1) / 2.0])
+            rad = max(tile.size_px) // 2
+        else:
+            center = tile.enu_to_px(np.asarray(gps_xy_m, float)[:2])
+            sg = float(gps_sigma_m or cfg.default_gps_sigma_m)
+            rad = int(math.ceil(cfg.search_sigmas * sg / s))
+        ci, cj = int(round(center[1])), int(round(center[0]))
+        r0, c0 = ci - rad - half, cj - rad - half
+        r1, c1 = ci + rad + half + 1, cj + rad + half + 1
+        pad = max(0, -r0, -c0, r1 - tile_gray.shape[0], c1 - tile_gray.shape[1])
+        tg = cv2.copyMakeBorder(tile_gray, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+        tm = cv2.copyMakeBorder(tile.mask.astype(np.uint8), pad, pad, pad, pad,
+                                cv2.BORDER_CONSTANT, value=0)
+        region = tg[r0 + pad:r1 + pad, c0 + pad:c1 + pad]
+        region_mask = tm[r0 + pad:r1 + pad, c0 + pad:c1 + pad]
+        if region_mask.mean() < cfg.min_valid_fraction:
+            return CrossViewEstimate.invalid('satellite tile has no data in the search window',
+                                             NAME)
+        sat_feats, _ = _features(region, region_mask > 0, cfg.blur_px)
+        # Fill no-data with the mean so it does not correlate.
+        fill = region_mask == 0
+        for f in sat_feats:
+            f[fill] = float(f[~fill].mean()) if (~fill).any() else 0.0
+        yaws = self._yaw_hypotheses(heading_rad, heading_sigma_rad)
+        scores = []
+        for yaw in yaws:
+            bev, ok = render_bev(gray, intr, yaw, cam_h, pitch, s, cfg.bev_range_m,
+                                 cfg.bev_near_m)
+            feats, m = _features(bev, ok, cfg.blur_px)
+            if m.sum() < 50:
+                return CrossViewEstimate.invalid('bird\'s-eye view is empty (camera height / '
+                                                 'pitch / intrinsics?)', NAME)
+            sc = np.mean([masked_ncc(sf, tf, m) for sf, tf in zip(sat_feats, feats)], axis=0)
+            scores.append(sc)
+        vol = np.stack(scores)  # (yaw, dy, dx)
+        return self._summarize(vol, yaws, region.shape, (r0, c0), half, tile)
+
+    def _yaw_hypotheses(self, heading_rad, heading_sigma_rad) -> np.ndarray:
+        cfg = self.config
+        step = math.radians(cfg.yaw_step_deg)
+        if heading_rad is None:
+            sig = math.radians(cfg.default_heading_sigma_deg)
+            heading_rad = 0.0
+        else:
+            sig = float(heading_sigma_rad or math.radians(cfg.default_heading_sigma_deg))
+        half_w = min(cfg.yaw_search_sigmas * sig, math.pi)
+        if half_w >= math.pi - 1e-9:
+            return np.arange(-math.pi, math.pi, step)
+        n = int(math.ceil(half_w / step))
+        return float(heading_rad) + step * np.arange(-n, n + 1)
+
+    def _summarize(self, vol, yaws, region_shape, origin, half, tile) -> CrossViewEstimate:
+        cfg = self.config
+        s = tile.m_per_px
+        k = int(np.argmax(vol))
+        yi, dy, dx = np.unravel_index(k, vol.shape)
+        best = float(vol[yi, dy, dx])
+        # Camera pixel in the tile for every offset: origin + offset + half.
+        yy, xx = np.meshgrid(np.arange(vol.shape[1]), np.arange(vol.shape[2]), indexing='ij')
+        dist_m = np.hypot(yy - dy, xx - dx) * s
+        dyaw = np.abs(np.angle(np.exp(1j * (yaws - yaws[yi]))))
+        far = (dist_m[None] > cfg.exclusion_radius_m) | (
+            dyaw[:, None, None] > math.radians(cfg.exclusion_yaw_deg))
+        second = float(vol[far].max()) if far.any() else -1.0
+        margin = best - second
+        extras = {'peak_ncc': best, 'second_ncc': second, 'margin': margin}
+        if best < cfg.min_peak_ncc:
+            return CrossViewEstimate.invalid(f'correlation peak {best:.2f} < '
+                                             f'{cfg.min_peak_ncc}', NAME, extras=extras)
+        if margin < cfg.min_peak_margin:
+            return CrossViewEstimate.invalid(f'correlation peak not distinct (margin '
+                                             f'{margin:.3f} < {cfg.min_peak_margin})', NAME,
+                                             extras=extras)
+        w = np.exp((vol - best) / cfg.temperature)
+        w /= w.sum()
+        u = origin[1] + xx + half
+        v = origin[0] + yy + half
+        xy = tile.px_to_enu(np.stack([u, v], -1))
+        px, py = xy[..., 0][None], xy[..., 1][None]
+        rel_yaw = np.angle(np.exp(1j * (yaws - yaws[yi])))[:, None, None]
+        # Report the peak (MAP); the covariance is the softmax's second moment about it, so
+        # it also covers the distance between the peak and the distribution's mean.
+        peak_xy = xy[dy, dx]
+        mx, my, myaw = float(peak_xy[0]), float(peak_xy[1]), 0.0
+        d = [px - mx, py - my, rel_yaw]
+        cov = np.array([[float((w * a * b).sum()) for b in d] for a in d])
+        step = math.radians(cfg.yaw_step_deg)
+        cov += np.diag([s * s / 12 + cfg.sigma_floor_xy_m ** 2] * 2
+                       + [step * step / 12 + cfg.sigma_floor_yaw_rad ** 2])
+        peak_mass = float(w[~far].sum())
+        conf = min(1.0, margin / (2 * cfg.min_peak_margin)) * peak_mass
+        extras['peak_mass'] = peak_mass
+        return CrossViewEstimate(valid=True, x_m=mx, y_m=my,
+                                 yaw_rad=wrap_angle(float(yaws[yi]) + myaw), covariance=cov,
+                                 confidence=float(conf), num_inliers=0, estimator=NAME,
+                                 extras=extras)

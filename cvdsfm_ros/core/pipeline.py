@@ -1,0 +1,258 @@
+"""The localization pipeline for one image at a time, shared by the offline run and the nodes.
+
+Per image: features, candidate pairs by position and viewing direction, matching with geometric
+verification, the cross-view prior against the satellite tile, and the incremental mapper. The
+nodes run the same steps split over processes (feature_matcher, cross_view_prior, mapper) with
+the functions below; ``cvdsfm run`` calls :class:`LocalizationPipeline` directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from cvdsfm_ros.core.geodesy import LocalFrame
+from cvdsfm_ros.core.types import Intrinsics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """What the offline pipeline uses; the component configs hold the algorithms' settings."""
+
+    features: str = field(default='disk+lightglue', metadata={
+        'help': 'feature preset', 'choices': ('disk+lightglue', 'aliked+lightglue', 'sift+nn',
+                                              'xfeat+lighterglue')})
+    use_crossview_prior: bool = field(default=True, metadata={
+        'help': 'estimate cross-view priors (False: the paper\'s Variant A)'})
+    use_gps: bool = field(default=True, metadata={
+        'help': 'use GPS as coarse position (search windows, pair selection, fallback prior)'})
+    crossview_estimator: str = field(default='auto', metadata={
+        'help': 'cross-view estimator name (auto: by camera kind)'})
+    tile_half_size_min_m: float = field(default=40.0, metadata={
+        'help': 'smallest half-size of the satellite crop around the coarse position',
+        'min': 5.0, 'max': 5000.0})
+    tile_gps_sigmas: float = field(default=4.0, metadata={
+        'help': 'crop half-size = this many GPS sigmas + the minimum', 'min': 0.0, 'max': 50.0})
+    whole_tile_half_size_m: float = field(default=150.0, metadata={
+        'help': 'half-size of the search crop when no coarse position is known',
+        'min': 10.0, 'max': 10000.0})
+
+
+@dataclass
+class ImageInput:
+    """One image with what is known about it when it arrives."""
+
+    image_id: str
+    vehicle: str
+    kind: str
+    stamp_ns: int
+    image: np.ndarray
+    intrinsics: Optional[Intrinsics] = None
+    gps_enu_m: Optional[np.ndarray] = None
+    gps_sigma_m: Optional[float] = None
+    heading_rad: Optional[float] = None
+    heading_sigma_rad: Optional[float] = None
+    altitude_agl_m: Optional[float] = None
+
+
+def view_direction(kind: str, heading_rad: Optional[float]) -> Optional[np.ndarray]:
+    """Return a rough optical axis in ENU from the kind and a heading, for pair selection."""
+    if heading_rad is None:
+        return None
+    horizontal = np.array([np.cos(heading_rad), np.sin(heading_rad), 0.0])
+    if kind == 'aerial':  # mostly downwards: the horizontal part matters less
+        return 0.4 * horizontal + np.array([0.0, 0.0, -1.0])
+    return horizontal
+
+
+def crop_request(centre_xy: Optional[np.ndarray], sigma_m: Optional[float], m_per_px: float,
+                 cfg: PipelineConfig, bounds_enu_m: Optional[tuple] = None) -> tuple:
+    """Return the (centre, size in px) of the satellite crop to search.
+
+    Around the coarse position with a margin growing with its uncertainty, or the raster's
+    centre (the whole tile) without one.
+    """
+    if centre_xy is None:
+        b = bounds_enu_m or (0.0, 0.0, 0.0, 0.0)
+        centre = ((b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0)
+        half = cfg.whole_tile_half_size_m
+    else:
+        centre = (float(centre_xy[0]), float(centre_xy[1]))
+        half = cfg.tile_half_size_min_m + cfg.tile_gps_sigmas * float(sigma_m or 0.0)
+    return centre, int(np.clip(2.0 * half / m_per_px, 64, 4096))
+
+
+def crop_for(raster: Any, centre_xy: Optional[np.ndarray], sigma_m: Optional[float],
+             cfg: PipelineConfig) -> Any:
+    """Cut the satellite crop to search in from a local raster (see crop_request)."""
+    centre, size = crop_request(centre_xy, sigma_m, raster.m_per_px, cfg, raster.enu_bounds_m)
+    return raster.crop(centre, size_px=(size, size))
+
+
+def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
+                   intrinsics: Optional[Intrinsics], kind: str,
+                   gps_xy_m: Optional[np.ndarray], gps_sigma_m: Optional[float],
+                   heading_rad: Optional[float] = None,
+                   heading_sigma_rad: Optional[float] = None,
+                   altitude_m: Optional[float] = None) -> Any:
+    """Run a cross-view estimator on one image; ``get_tile(centre_xy, sigma)`` cuts the crop.
+
+    A ground view carries too little of the scene for a search over a whole raster, so a
+    ground image without a coarse position gets no estimate rather than a slow, unreliable one.
+    """
+    from cvdsfm_ros.core.crossview import CrossViewEstimate
+    if kind == 'ground' and gps_xy_m is None:
+        return CrossViewEstimate.invalid('ground image without a coarse position (GPS)',
+                                         'ground_bev_correlation')
+    tile = get_tile(gps_xy_m, gps_sigma_m)
+    h, w = image.shape[:2]
+    intr = intrinsics or Intrinsics.default_for(w, h)
+    return estimator.estimate(image, intr, tile, kind, gps_xy_m=gps_xy_m,
+                              gps_sigma_m=gps_sigma_m, heading_rad=heading_rad,
+                              heading_sigma_rad=heading_sigma_rad, altitude_m=altitude_m)
+
+
+def prior_observation(image_id: str, estimate: Any) -> Optional[Any]:
+    """Return the mapper's PriorObservation of a valid cross-view estimate, else None."""
+    from cvdsfm_ros.core.mapping import PriorObservation
+    if estimate is None or not estimate.valid:
+        return None
+    cov = np.asarray(estimate.covariance, float).reshape(3, 3)
+    if not np.isfinite(cov).all() or np.linalg.eigvalsh(cov).min() <= 0.0:
+        return None
+    return PriorObservation(image_id=image_id, x_m=float(estimate.x_m), y_m=float(estimate.y_m),
+                            yaw_rad=float(estimate.yaw_rad), covariance=cov,
+                            confidence=float(estimate.confidence))
+
+
+def gps_prior_observation(image_id: str, gps_enu_m: Optional[np.ndarray],
+                          gps_sigma_m: Optional[float], heading_rad: Optional[float] = None,
+                          heading_sigma_rad: Optional[float] = None) -> Optional[Any]:
+    """Return a weak prior from GPS (and heading) for an image without a cross-view estimate."""
+    from cvdsfm_ros.core.mapping import PriorObservation
+    if gps_enu_m is None or gps_sigma_m is None:
+        return None
+    s = float(gps_sigma_m)
+    yaw = float(heading_rad) if heading_rad is not None else 0.0
+    s_yaw = float(heading_sigma_rad) if heading_rad is not None and heading_sigma_rad else np.pi
+    cov = np.diag([s * s, s * s, s_yaw ** 2])
+    return PriorObservation(image_id=image_id, x_m=float(gps_enu_m[0]), y_m=float(gps_enu_m[1]),
+                            yaw_rad=yaw, covariance=cov, confidence=0.5,
+                            gps_enu_m=np.asarray(gps_enu_m, float),
+                            gps_sigma_m=np.array([s, s, 2.0 * s]))
+
+
+def attach_gps(prior: Any, gps_enu_m: Optional[np.ndarray], gps_sigma_m: Optional[float]) -> Any:
+    """Attach the GPS position to a cross-view prior (the mapper uses it for z and alignment)."""
+    if prior is not None and gps_enu_m is not None:
+        s = float(gps_sigma_m or 5.0)
+        prior.gps_enu_m = np.asarray(gps_enu_m, float)
+        prior.gps_sigma_m = np.array([s, s, 2.0 * s])
+    return prior
+
+
+class LocalizationPipeline:
+    """Register images one by one into a geo-referenced incremental map."""
+
+    def __init__(self, frame: LocalFrame, raster_path: Optional[str],
+                 config: PipelineConfig = PipelineConfig(), feature_config: Any = None,
+                 pair_config: Any = None, crossview_config: Any = None,
+                 mapper_config: Any = None) -> None:
+        from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
+        from cvdsfm_ros.core.features.config import PairConfig
+        from cvdsfm_ros.core.mapping import Mapper, MapperConfig
+        self.cfg = config
+        self.frame = frame
+        self.features = get_pipeline(config.features, feature_config or FeatureConfig())
+        self.pair_cfg = pair_config or PairConfig()
+        self.mapper = Mapper(mapper_config or MapperConfig())
+        self.raster = None
+        self.estimator = None
+        if config.use_crossview_prior and raster_path:
+            from cvdsfm_ros.core.crossview import get_estimator
+            from cvdsfm_ros.core.tiles import GeoRaster
+            self.raster = GeoRaster(raster_path, frame)
+            self.estimator = get_estimator(config.crossview_estimator, crossview_config)
+        self.seen: List[Any] = []
+        self.feats: Dict[str, Any] = {}
+        self.K: Dict[str, Optional[np.ndarray]] = {}  # noqa: N815
+        self.priors: Dict[str, Any] = {}
+        self.timings_s: Dict[str, List[float]] = {'features': [], 'matching': [],
+                                                  'crossview': [], 'mapper': []}
+
+    def cross_view(self, item: ImageInput) -> Any:
+        """Estimate the cross-view prior of one image (None without raster or estimator)."""
+        if self.estimator is None:
+            return None
+        use = self.cfg.use_gps and item.gps_enu_m is not None
+        return estimate_prior(
+            self.estimator, lambda c, s: crop_for(self.raster, c, s, self.cfg), item.image,
+            item.intrinsics, item.kind,
+            np.asarray(item.gps_enu_m[:2], float) if use else None,
+            item.gps_sigma_m if use else None, item.heading_rad, item.heading_sigma_rad,
+            item.altitude_agl_m)
+
+    def process(self, item: ImageInput, step: bool = True) -> Any:
+        """Run every stage for one image; return the mapper's step result (or None)."""
+        from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
+        from cvdsfm_ros.core.features.verify import verify_matches
+        from cvdsfm_ros.core.mapping import ImageObservation
+        t0 = time.perf_counter()
+        feats = self.features.extract(item.image)
+        self.timings_s['features'].append(time.perf_counter() - t0)
+        h, w = item.image.shape[:2]
+        self.mapper.add_image(ImageObservation(
+            image_id=item.image_id, vehicle=item.vehicle, kind=item.kind,
+            stamp_ns=item.stamp_ns, intrinsics=item.intrinsics, width_px=w, height_px=h,
+            keypoints=np.asarray(feats.keypoints, float)))
+        t0 = time.perf_counter()
+        estimate = self.cross_view(item)
+        self.timings_s['crossview'].append(time.perf_counter() - t0)
+        prior = prior_observation(item.image_id, estimate)
+        if prior is None and self.cfg.use_gps:
+            prior = gps_prior_observation(item.image_id, item.gps_enu_m, item.gps_sigma_m,
+                                          item.heading_rad, item.heading_sigma_rad)
+        elif self.cfg.use_gps:
+            attach_gps(prior, item.gps_enu_m, item.gps_sigma_m)
+        if prior is not None:
+            self.mapper.add_prior(prior)
+            self.priors[item.image_id] = estimate
+        t0 = time.perf_counter()
+        position = None
+        if prior is not None:
+            position = np.array([prior.x_m, prior.y_m, 0.0])
+        cand = PairCandidate(item.image_id, position, view_direction(item.kind, item.heading_rad))
+        chosen = select_pairs(cand, self.seen, k_max=self.pair_cfg.k_max,
+                              max_distance_m=self.pair_cfg.max_distance_m,
+                              max_view_angle_deg=self.pair_cfg.max_view_angle_deg)
+        K = item.intrinsics.K if item.intrinsics is not None else None  # noqa: N806
+        for other in chosen:
+            m = self.features.match(self.feats[other], feats)
+            if len(m.indices) == 0:
+                continue
+            v = verify_matches(self.feats[other].keypoints, feats.keypoints, m,
+                               K_a=self.K[other], K_b=K)
+            if v.num_inliers > 0:
+                self.mapper.add_matches(other, item.image_id, np.asarray(m.indices),
+                                        np.asarray(v.inliers, bool))
+        self.timings_s['matching'].append(time.perf_counter() - t0)
+        self.seen.append(cand)
+        self.feats[item.image_id] = feats
+        self.K[item.image_id] = K
+        if not step:
+            return None
+        t0 = time.perf_counter()
+        result = self.mapper.step()
+        self.timings_s['mapper'].append(time.perf_counter() - t0)
+        return result
+
+    def finish(self, extra_steps: int = 3) -> None:
+        """Give waiting images more chances once everything has arrived."""
+        for _ in range(extra_steps):
+            self.mapper.step()
