@@ -1,0 +1,1 @@
+"""Adapters: one module per fast-moving dependency, so API changes touch one file."""
