@@ -1,0 +1,144 @@
+"""Benchmark the incremental mapper: per-image update time vs. one batch LM, and accuracy.
+
+Synthetic correspondences (no rendering), from test/test_mapping.make_problem: ground cameras
+at 2 m along a loop, drones at 40-80 m, 0.5 px noise, priors with 1 m / 2 deg noise.
+
+    python bench/mapper.py                     # sizes 50 200 500 (500: well over 30 min
+                                               # on 2 shared cores; each step re-solves the
+                                               # whole geo-anchored map)
+    python bench/mapper.py --sizes 50 100 200  # what was measured here (~12 min)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO), str(REPO / 'test')]
+
+from cvdsfm_ros.core.adapters import gtsam_adapter as ga  # noqa: E402
+from cvdsfm_ros.core.mapping import Mapper, MapperConfig  # noqa: E402
+from cvdsfm_ros.core.mapping import priors as pr  # noqa: E402
+from test_mapping import feed, make_problem, position_errors  # noqa: E402
+
+
+def batch_time(m: Mapper, seed: int = 0, max_iterations: int = 10):
+    """Time one full LM bundle adjustment of the current problem from a perturbed start."""
+    import gtsam
+    rng = np.random.default_rng(seed)
+    g = m.graph.full_graph()
+    init = gtsam.Values()
+    est = m.graph.estimate
+    for k in est.keys():
+        if ga.is_pose_key(k):
+            xi = np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.3, 3)]
+            init.insert(k, est.atPose3(k).retract(xi))
+        else:
+            init.insert(k, np.asarray(est.atPoint3(k)) + rng.normal(0, 0.3, 3))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    t0 = time.perf_counter()
+    opt = gtsam.LevenbergMarquardtOptimizer(g, init, params)
+    opt.optimize()
+    return time.perf_counter() - t0, opt.iterations(), g.size()
+
+
+def _print_row(r: dict) -> None:
+    print(f"| {r['size']} | {r['step_ms']:.0f} | {r['step_max_ms']:.0f} | "
+          f"{r['batch_s']:.2f} ({r['batch_iters']}) | {r['factors']} | {r['landmarks']} | "
+          f"{r['mean_err_m']:.3f} |", flush=True)
+
+
+def timing(sizes, n_points: int, seed: int) -> list:
+    """Feed one growing problem, time step() per image around each size, batch LM there."""
+    n_total = max(sizes)
+    n_aerial = max(n_total // 5, 1)
+    n_ground = n_total - n_aerial
+    radius = max(30.0, 2.5 * n_ground / (2 * np.pi) * 0.8)
+    prob = make_problem(n_ground=n_ground, n_aerial=n_aerial, n_points=n_points, seed=seed,
+                        radius_m=radius, max_pairs_per_image=8)
+    m = Mapper(MapperConfig())
+    by_new = {}
+    for a, b, idx, mask in prob.matches:
+        by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
+    rows, times = [], []
+    todo = sorted(sizes)
+    for im in prob.images:
+        i = im.image_id
+        m.add_image(im)
+        m.add_prior(prob.priors[i])
+        for a, b, idx, mask in by_new.get(i, []):
+            m.add_matches(a, b, idx, mask)
+        t0 = time.perf_counter()
+        m.step()
+        times.append(time.perf_counter() - t0)
+        n_reg = m.status()['registered']
+        if todo and n_reg >= todo[0]:
+            size = todo.pop(0)
+            window = np.array(times[-10:])
+            bt, iters, nf = batch_time(m)
+            err = position_errors(m, prob)
+            st = m.status()
+            rows.append({'size': size, 'step_ms': 1e3 * window.mean(),
+                         'step_max_ms': 1e3 * window.max(), 'batch_s': bt,
+                         'batch_iters': iters, 'factors': nf, 'landmarks': st['landmarks'],
+                         'mean_err_m': float(np.mean(list(err.values())))})
+            _print_row(rows[-1])
+    return rows
+
+
+def accuracy(seed: int) -> list:
+    """Full system and Variant A on the 40-image test world."""
+    prob = make_problem(n_ground=30, n_aerial=10, n_points=2500, seed=seed)
+    out = []
+    for name, cfg in (('full (priors as factors)', MapperConfig()),
+                      ('Variant A (no prior factors)', MapperConfig(use_prior_factors=False))):
+        m = Mapper(cfg)
+        t0 = time.perf_counter()
+        feed(m, prob)
+        dt = time.perf_counter() - t0
+        err = np.array(list(position_errors(m, prob).values()))
+        poses = m.poses(with_covariance=False)
+        ids = sorted(i for i, r in poses.items() if r.mode == 'registered')
+        src = np.array([poses[i].T_map_cam[:3, 3] for i in ids])
+        dst = np.array([prob.T_gt[i][:3, 3] for i in ids])
+        s, R, t = pr.umeyama(src, dst)
+        al = np.linalg.norm(s * src @ R.T + t - dst, axis=1)
+        st = m.status()
+        out.append({'name': name, 'registered': f"{st['registered']}/{st['received']}",
+                    'mean': err.mean(), 'max': err.max(), 'sim3_mean': al.mean(),
+                    'reproj': st['mean_reprojection_px'], 'time_s': dt})
+    return out
+
+
+def main(argv=None) -> int:
+    """Run the benchmark and print the tables."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--sizes', type=int, nargs='+', default=[50, 200, 500])
+    ap.add_argument('--points', type=int, default=0,
+                    help='3D points of the timing world (default: 25 per image)')
+    ap.add_argument('--seed', type=int, default=0)
+    args = ap.parse_args(argv)
+    print('## Accuracy (40 images: 30 ground + 10 aerial, priors 1 m / 2 deg)')
+    print('| system | registered | mean err m | max err m | err after Sim(3) to GT m '
+          '| reproj px | time s |')
+    print('|---|---|---|---|---|---|---|', flush=True)
+    for r in accuracy(args.seed):
+        print(f"| {r['name']} | {r['registered']} | {r['mean']:.3f} | {r['max']:.3f} | "
+              f"{r['sim3_mean']:.3f} | {r['reproj']:.3f} | {r['time_s']:.1f} |", flush=True)
+    n_points = args.points or 25 * max(args.sizes)
+    print(f'\n## Per-image update time vs one batch LM ({n_points} points)')
+    print('| registered | step() mean ms (last 10) | max ms | batch LM s (iters) | factors '
+          '| landmarks | mean err m |')
+    print('|---|---|---|---|---|---|---|', flush=True)
+    timing(args.sizes, n_points, args.seed)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""Everything the package needs from GTSAM, in one module (gtsam 4.3 Python wheel).
+
+GTSAM's Pose3 tangent order is [rotation, translation] in the body frame; ROS covariances are
+(x, y, z, rx, ry, rz) in the parent frame. :func:`pose_cov_to_ros` converts between them.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from typing import Dict, Iterable, Optional, Sequence
+
+import gtsam
+import numpy as np
+
+LOG = logging.getLogger(__name__)
+
+#: exceptions GTSAM raises on degenerate systems (IndeterminantLinearSystemException,
+#: CheiralityException both arrive as RuntimeError subclasses in the wheel)
+GTSAM_ERRORS = (RuntimeError, ValueError)
+
+
+def pose_key(slot: int) -> int:
+    """Key of the pose variable of a slot."""
+    return gtsam.symbol('x', slot)
+
+
+def landmark_key(lm: int) -> int:
+    """Key of a landmark variable."""
+    return gtsam.symbol('l', lm)
+
+
+def is_pose_key(key: int) -> bool:
+    """Whether a key is a pose (symbol 'x')."""
+    return gtsam.Symbol(key).chr() == ord('x')
+
+
+def key_groups(groups: Dict[int, int]):
+    """Build a KeyGroupMap for ISAM2.update's constrainedKeys (low groups go first)."""
+    m = gtsam.KeyGroupMap()
+    for k, g in groups.items():
+        m.insert2(k, g)
+    return m
+
+
+def key_name(key: int) -> str:
+    """Readable form of a key, e.g. 'x12'."""
+    s = gtsam.Symbol(key)
+    return f'{chr(s.chr())}{s.index()}'
+
+
+def pose3(T: np.ndarray) -> gtsam.Pose3:  # noqa: N803
+    """Pose3 from a 4x4 matrix."""
+    return gtsam.Pose3(np.asarray(T, dtype=float))
+
+
+def matrix(p: gtsam.Pose3) -> np.ndarray:
+    """4x4 matrix of a Pose3."""
+    return np.asarray(p.matrix())
+
+
+def calibration(fx: float, fy: float, cx: float, cy: float) -> gtsam.Cal3_S2:
+    """Pinhole calibration without skew."""
+    return gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
+
+
+def isam2(relinearize_threshold: float, relinearize_skip: int,
+          landmark_threshold: Optional[float] = None) -> gtsam.ISAM2:
+    """Create a fresh ISAM2 instance (optionally a separate landmark relinearize threshold)."""
+    params = gtsam.ISAM2Params()
+    if landmark_threshold is None:
+        params.setRelinearizeThreshold(relinearize_threshold)
+    else:
+        th = gtsam.ISAM2ThresholdMap()
+        th.insert(('x', np.full(6, relinearize_threshold)))
+        th.insert(('l', np.full(3, landmark_threshold)))
+        params.setRelinearizeThreshold(th)
+    params.relinearizeSkip = relinearize_skip
+    return gtsam.ISAM2(params)
+
+
+def gaussian(sigmas: Sequence[float]) -> gtsam.noiseModel.Base:
+    """Diagonal noise model."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
+
+
+def gaussian_cov(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    """Full-covariance noise model."""
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
+
+
+def huber(sigma: float, dim: int, k: float) -> gtsam.noiseModel.Base:
+    """Isotropic Huber-robust noise model."""
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k),
+                                          gtsam.noiseModel.Isotropic.Sigma(dim, sigma))
+
+
+def projection_factor(uv: np.ndarray, noise, pkey: int, lkey: int, cal: gtsam.Cal3_S2):
+    """Reprojection factor of landmark ``lkey`` seen at ``uv`` by pose ``pkey``."""
+    return gtsam.GenericProjectionFactorCal3_S2(np.asarray(uv, dtype=float), noise, pkey, lkey,
+                                                cal)
+
+
+def pose_prior(key: int, T: np.ndarray, sigmas: Sequence[float]):  # noqa: N803
+    """Full pose prior; sigmas in the body tangent [rot, trans]."""
+    return gtsam.PriorFactorPose3(key, pose3(T), gaussian(sigmas))
+
+
+def translation_prior(key: int, xyz: np.ndarray, sigmas: Sequence[float]):
+    """Prior on a pose's position in the map frame (GPSFactor)."""
+    return gtsam.GPSFactor(key, np.asarray(xyz, dtype=float), gaussian(sigmas))
+
+
+def point_prior(key: int, xyz: np.ndarray, sigma: float):
+    """Prior on a landmark."""
+    return gtsam.PriorFactorPoint3(key, np.asarray(xyz, dtype=float),
+                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+
+
+def custom_factor(noise, keys: Sequence[int], fn):
+    """Wrap ``fn(this, values, jacobians)`` in a gtsam.CustomFactor."""
+    return gtsam.CustomFactor(noise, list(keys), fn)
+
+
+def graph(factors: Iterable) -> gtsam.NonlinearFactorGraph:
+    """Collect factors into a NonlinearFactorGraph."""
+    g = gtsam.NonlinearFactorGraph()
+    for f in factors:
+        g.add(f)
+    return g
+
+
+def values(items: Dict[int, object]) -> gtsam.Values:
+    """Values from a dict key -> Pose3 or (3,) point."""
+    v = gtsam.Values()
+    for k, x in items.items():
+        if isinstance(x, gtsam.Pose3):
+            v.insert(k, x)
+        else:
+            v.insert(k, np.asarray(x, dtype=float))
+    return v
+
+
+def value_of(vals: gtsam.Values, key: int):
+    """Read a pose (Pose3) or landmark ((3,) array) from Values."""
+    if gtsam.Symbol(key).chr() == ord('x'):
+        return vals.atPose3(key)
+    return np.asarray(vals.atPoint3(key))
+
+
+def batch_lm(g: gtsam.NonlinearFactorGraph, init: gtsam.Values, max_iterations: int):
+    """Full Levenberg-Marquardt refinement; returns the optimized Values."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    return gtsam.LevenbergMarquardtOptimizer(g, init, params).optimize()
+
+
+def nearby_key(err: Exception) -> Optional[int]:
+    """Return the key named in an IndeterminantLinearSystemException message, if any."""
+    m = re.search(r'variable\s+(\d+)', str(err))
+    return int(m.group(1)) if m else None
+
+
+def brief(err: Exception) -> str:
+    """One-line form of a GTSAM exception message."""
+    return ' '.join(str(err).split())[:160]
+
+
+def rot_exp(w: np.ndarray) -> np.ndarray:
+    """SO(3) exponential map."""
+    return np.asarray(gtsam.Rot3.Expmap(np.asarray(w, dtype=float)).matrix())
+
+
+def pose_cov_to_ros(cov_body: np.ndarray, R_map_cam: np.ndarray) -> np.ndarray:  # noqa: N803
+    """Convert a Pose3 marginal (body [rot, trans]) to ROS order (x,y,z,rx,ry,rz), map frame.
+
+    To first order a body perturbation [w, v] moves the position by R v and the rotation by
+    R w in the map frame (T Exp(xi) = (R Exp(w), t + R v)).
+    """
+    R = np.asarray(R_map_cam, dtype=float)
+    perm = np.zeros((6, 6))
+    perm[0:3, 3:6] = np.eye(3)  # ROS position <- gtsam translation
+    perm[3:6, 0:3] = np.eye(3)  # ROS rotation <- gtsam rotation
+    A = np.zeros((6, 6))
+    A[0:3, 0:3] = R
+    A[3:6, 3:6] = R
+    M = A @ perm
+    out = M @ np.asarray(cov_body, dtype=float) @ M.T
+    return 0.5 * (out + out.T)

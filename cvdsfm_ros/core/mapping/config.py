@@ -1,0 +1,86 @@
+"""Configuration of the incremental mapper (one frozen dataclass, units in field names)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+def _f(default, help_text: str, lo=None, hi=None, choices=None):
+    """Build a dataclass field with the metadata the ROS nodes turn into descriptors."""
+    meta = {'help': help_text}
+    if lo is not None:
+        meta['min'] = lo
+    if hi is not None:
+        meta['max'] = hi
+    if choices is not None:
+        meta['choices'] = choices
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Parameters of :class:`cvdsfm_ros.core.mapping.Mapper`."""
+
+    use_prior_factors: bool = _f(True, 'priors as factors (full system); false = Variant A: '
+                                       'local map, Sim(3)-aligned to the priors for output')
+    # initialization
+    init_min_inliers: int = _f(30, 'essential-matrix inliers needed by the initial pair', 8)
+    init_min_tri_angle_deg: float = _f(1.0, 'median triangulation angle of the initial pair',
+                                       0.0, 30.0)
+    init_max_pairs: int = _f(10, 'candidate initial pairs tried per step', 1)
+    essential_max_error_px: float = _f(4.0, 'RANSAC threshold of the essential matrix', 0.1)
+    # registration
+    min_pnp_inliers: int = _f(15, 'PnP inliers needed to register an image', 6)
+    min_pnp_inlier_ratio: float = _f(0.25, 'PnP inlier ratio needed to register', 0.0, 1.0)
+    pnp_max_error_px: float = _f(4.0, 'RANSAC threshold of PnP', 0.1)
+    min_prior_confidence: float = _f(0.0, 'priors with lower confidence are ignored', 0.0, 1.0)
+    min_correspondences: int = _f(20, '2D-3D correspondences to try PnP', 6)
+    max_prior_mahalanobis_sq: float = _f(25.0, 'reject a PnP pose whose x/y/yaw disagrees '
+                                               'with the prior beyond this squared distance', 1.0)
+    retry_after_registrations: int = _f(5, 'retry a failed image after this many new '
+                                           'registrations (or 20% more correspondences)', 1)
+    nbv_num_candidates: int = _f(3, 'candidates per step for which PnP (and Unc) is computed',
+                                 1)
+    nbv_lambda: float = _f(1.0, 'weight of Unc (trace of the PnP position covariance, m^2) '
+                                'in the next-best-view score', 0.0)
+    nbv_track_len_cap: int = _f(3, 'feature weight w_j = min(track length, cap) / cap', 1)
+    max_registrations_per_step: int = _f(50, 'images registered per step() at most', 1)
+    prior_only_after_steps: int = _f(1, 'steps an image with a prior waits for matches before '
+                                        'it is placed from its prior alone', 0)
+    # triangulation and outliers
+    min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
+    max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)
+    max_track_len: int = _f(50, 'union-find tracks longer than this are split', 2)
+    pixel_sigma_px: float = _f(1.0, 'reprojection noise sigma', 0.01)
+    huber_k: float = _f(1.345, 'Huber threshold in sigmas for reprojection factors', 0.1)
+    # priors (paper's L_T)
+    lambda_t: float = _f(1.0, 'scale of the x/y/yaw prior information', 0.0)
+    lambda_R: float = _f(0.1, 'scale of the relative-yaw prior information', 0.0)  # noqa
+    lambda_m: float = _f(0.1, 'scale of the relative-motion (x/y) prior information', 0.0)
+    alpha: float = _f(0.01, 'w_i = 1 / (1 + alpha N_matches_i)', 0.0)
+    beta: float = _f(0.01, 'w_ij = 1 / (1 + beta N_matches_ij)', 0.0)
+    ground_height_m: float = _f(0.0, 'terrain height (ENU up) of the weak z prior', -1e4, 1e4)
+    ground_camera_height_m: float = _f(2.0, 'ground camera height above terrain', 0.0)
+    ground_z_sigma_m: float = _f(2.0, 'weak z prior sigma, ground cameras', 0.01)
+    ground_pitch_deg: float = _f(0.0, 'nominal pitch below horizon, ground cameras', -90, 90)
+    ground_tilt_sigma_deg: float = _f(10.0, 'weak roll/pitch prior sigma, ground', 0.1)
+    aerial_altitude_m: float = _f(60.0, 'nominal aerial camera height above terrain', 0.0)
+    aerial_z_sigma_m: float = _f(50.0, 'weak z prior sigma, aerial cameras', 0.01)
+    aerial_pitch_deg: float = _f(90.0, 'nominal pitch below horizon, aerial (90 = nadir)',
+                                 -90, 90)
+    aerial_tilt_sigma_deg: float = _f(40.0, 'weak roll/pitch prior sigma, aerial', 0.1)
+    gauge_sigma: float = _f(1e-4, 'sigma of the gauge priors of a local (Variant A) map', 1e-9)
+    align_min_priors: int = _f(3, 'priors/GPS needed for the Sim(3) alignment (Variant A)', 3)
+    align_min_spread_m: float = _f(5.0, 'RMS spread of those positions needed', 0.0)
+    # iSAM2
+    relinearize_threshold: float = _f(0.01, 'iSAM2 relinearizeThreshold', 0.0)
+    landmark_relinearize_threshold_m: float = _f(0.1, 'iSAM2 relinearize threshold of '
+                                                      'landmarks (0 = same as poses)', 0.0)
+    relinearize_skip: int = _f(1, 'iSAM2 relinearizeSkip', 1)
+    extra_updates: int = _f(0, 'extra iSAM2 update() calls per step', 0)
+    post_updates: int = _f(1, 'extra iSAM2 update() calls after each factor addition', 0)
+    batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
+    batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
+    compute_covariance: bool = _f(True, 'marginal covariances in poses()')
+    max_rebuilds_per_step: int = _f(3, 'iSAM2 rebuilds after exceptions per update', 1)
+    seed: int = _f(0, 'RANSAC seed (deterministic runs)')

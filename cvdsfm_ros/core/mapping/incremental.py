@@ -1,0 +1,945 @@
+"""The online incremental mapper (CVD-SfM Sec. III-C on iSAM2), free of ROS.
+
+Feed it images (keypoints), cross-view priors and verified two-view matches in any order, call
+:meth:`Mapper.step` whenever convenient. With priors as factors (the full system) the map is in
+the geo (ENU) frame from the first pair on; without them (Variant A) a gauge-fixed local map is
+built and mapped to the geo frame by a Sim(3) fitted to the priors/GPS once enough are known.
+
+Per registration: next-best-view over waiting images (score = sum_j w_j visible_j - lambda Unc,
+Unc = trace of the PnP position covariance), PnP + LO-RANSAC (pycolmap), checks (inliers, prior
+Mahalanobis), DLT triangulation of new union-find tracks (refined jointly by iSAM2), Huber
+reprojection factors, the paper's weighted x/y/yaw, relative-yaw and relative-motion priors,
+weak kind-specific tilt/height priors, and a drop of observations beyond ``max_reproj_px``.
+
+Not done: intrinsics are fixed per vehicle (f = 1.2 max(H, W) without calibration; no focal
+refinement); two landmarks of one physical point found through different tracks are not
+merged; landmarks are only re-checked when a pose that sees them is added.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Hashable, List, Optional, Tuple
+
+import numpy as np
+
+from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.adapters import pycolmap_adapter as pc
+from cvdsfm_ros.core.mapping import priors as pr
+from cvdsfm_ros.core.mapping.config import MapperConfig
+from cvdsfm_ros.core.mapping.graph import FactorBuilder, FactorSpec, Graph
+from cvdsfm_ros.core.mapping.tracks import (Tracks, feat, max_ray_angle_deg, project,
+                                            projection_matrix, triangulate)
+from cvdsfm_ros.core.types import AERIAL, KINDS, Intrinsics
+
+LOG = logging.getLogger(__name__)
+
+WAITING, REGISTERED, PRIOR_ONLY = 'waiting', 'registered', 'prior_only'
+
+
+@dataclass
+class ImageObservation:
+    """An image's keypoints (original pixels) and camera."""
+
+    image_id: Hashable
+    vehicle: str
+    kind: str
+    stamp_ns: int
+    intrinsics: Optional[Intrinsics]
+    width_px: int
+    height_px: int
+    keypoints: np.ndarray
+
+
+@dataclass
+class PriorObservation:
+    """Cross-view prior (x, y, yaw in the map frame, covariance of those) and optional GPS."""
+
+    image_id: Hashable
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    covariance: np.ndarray
+    confidence: float = 1.0
+    gps_enu_m: Optional[np.ndarray] = None
+    gps_sigma_m: Optional[np.ndarray] = None
+
+
+@dataclass
+class PoseResult:
+    """A pose estimate: T_map_cam, ROS-order 6x6 covariance in the map frame, mode."""
+
+    T_map_cam: np.ndarray
+    cov6: Optional[np.ndarray]
+    mode: str
+    num_observations: int
+
+
+@dataclass
+class StepResult:
+    """What one :meth:`Mapper.step` changed."""
+
+    changed: Dict[Hashable, PoseResult] = field(default_factory=dict)
+    registered: List[Hashable] = field(default_factory=list)
+    prior_only: List[Hashable] = field(default_factory=list)
+    rejected: List[Hashable] = field(default_factory=list)
+    duration_s: float = 0.0
+
+
+@dataclass
+class _Img:
+    idx: int
+    obs: ImageObservation
+    cam_id: int
+    prior: Optional[PriorObservation] = None
+    state: str = WAITING
+    slot: Optional[int] = None
+    n_map_matches: int = 0
+    steps_waited: int = 0
+    failed_at: int = 0  # correspondences at the last failed PnP
+    failed_reg: int = 0  # registrations in the map at the last failure
+
+
+class Mapper:
+    """Incremental SfM with cross-view priors on GTSAM iSAM2 (see the module docstring)."""
+
+    def __init__(self, config: Optional[MapperConfig] = None) -> None:
+        """Create an empty map."""
+        self.cfg = config or MapperConfig()
+        c = self.cfg
+        self.builder = FactorBuilder(c.pixel_sigma_px, c.huber_k)
+        self.graph = Graph(self.builder, c.relinearize_threshold, c.relinearize_skip,
+                           c.max_rebuilds_per_step, c.post_updates,
+                           c.landmark_relinearize_threshold_m or None)
+        self.tracks = Tracks()
+        self.images: Dict[Hashable, _Img] = {}
+        self.by_idx: List[_Img] = []
+        self.cameras: Dict[str, Tuple[int, np.ndarray, int, int]] = {}
+        self._lm_table: Dict[int, Dict[int, int]] = {}  # lm -> {img idx: kp}
+        self.pending_priors: Dict[Hashable, PriorObservation] = {}
+        self.pending_matches: List[Tuple[Hashable, Hashable, np.ndarray]] = []
+        self.initialized = False
+        self.geo = c.use_prior_factors
+        self.alignment: Optional[Tuple[float, np.ndarray, np.ndarray]] = None
+        self.next_slot = 0
+        self.next_lm = 0
+        self.num_rejected = 0
+        self.num_registrations = 0
+        self.last_update_s = 0.0
+        self._reported: Dict[Hashable, np.ndarray] = {}
+        self._cov_cache: Dict[int, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ inputs
+    def add_image(self, o: ImageObservation) -> bool:
+        """Add an image; returns False (and logs why) when it cannot be used."""
+        kps = np.asarray(o.keypoints, dtype=float).reshape(-1, 2) if o.keypoints is not None \
+            else np.zeros((0, 2))
+        if o.image_id in self.images:
+            LOG.warning('image %s added twice; ignored', o.image_id)
+            return False
+        if o.kind not in KINDS or o.width_px <= 0 or o.height_px <= 0:
+            LOG.warning('image %s: bad kind %r or size %sx%s; ignored', o.image_id, o.kind,
+                        o.width_px, o.height_px)
+            return False
+        o.keypoints = kps
+        cam_id = self._camera_for(o)
+        img = _Img(len(self.by_idx), o, cam_id)
+        self.images[o.image_id] = img
+        self.by_idx.append(img)
+        self.tracks.add_image(img.idx, len(kps))
+        if o.image_id in self.pending_priors:
+            img.prior = self.pending_priors.pop(o.image_id)
+        self._flush_matches()
+        return True
+
+    def _camera_for(self, o: ImageObservation) -> int:
+        if o.vehicle not in self.cameras:
+            intr = o.intrinsics or Intrinsics.default_for(o.width_px, o.height_px)
+            cam_id = len(self.cameras) + 1
+            self.cameras[o.vehicle] = (cam_id, intr.K, o.width_px, o.height_px)
+            self.builder.set_camera(cam_id, intr.K)
+        return self.cameras[o.vehicle][0]
+
+    def add_prior(self, p: PriorObservation) -> bool:
+        """Add (or replace) the prior of an image; the image may arrive later."""
+        cov = np.asarray(p.covariance, dtype=float)
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)) or \
+                np.any(np.linalg.eigvalsh(0.5 * (cov + cov.T)) <= 0) or \
+                not np.all(np.isfinite([p.x_m, p.y_m, p.yaw_rad])):
+            LOG.warning('prior of %s: bad values or covariance; ignored', p.image_id)
+            return False
+        if p.confidence < self.cfg.min_prior_confidence:
+            LOG.info('prior of %s: confidence %.2f too low; ignored', p.image_id, p.confidence)
+            return False
+        p.covariance = 0.5 * (cov + cov.T)
+        img = self.images.get(p.image_id)
+        if img is None:
+            self.pending_priors[p.image_id] = p
+            return True
+        had = img.prior is not None
+        img.prior = p
+        if self.geo and img.slot is not None and not had:
+            self._add_prior_factors(img, self._pose_key(img), [])
+        return True
+
+    def add_matches(self, a: Hashable, b: Hashable, indices: np.ndarray,
+                    inliers: Optional[np.ndarray] = None) -> bool:
+        """Add verified matches (M, 2) between images a and b (inlier mask (M,) optional)."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1, 2)
+        if inliers is not None:
+            mask = np.asarray(inliers, dtype=bool).reshape(-1)
+            if len(mask) != len(idx):
+                LOG.warning('matches %s-%s: mask length %d != %d; ignored', a, b, len(mask),
+                            len(idx))
+                return False
+            idx = idx[mask]
+        if a == b:
+            return False
+        self.pending_matches.append((a, b, idx))
+        self._flush_matches()
+        return True
+
+    def _flush_matches(self) -> None:
+        keep = []
+        for a, b, idx in self.pending_matches:
+            ia, ib = self.images.get(a), self.images.get(b)
+            if ia is None or ib is None:
+                keep.append((a, b, idx))
+                continue
+            ok = (idx[:, 0] >= 0) & (idx[:, 0] < len(ia.obs.keypoints)) & \
+                (idx[:, 1] >= 0) & (idx[:, 1] < len(ib.obs.keypoints))
+            if len(idx[ok]):
+                self.tracks.add_matches(ia.idx, ib.idx, idx[ok])
+        self.pending_matches = keep
+
+    # ------------------------------------------------------------------ helpers
+    def _K(self, img: _Img) -> np.ndarray:  # noqa: N802
+        return self.cameras[img.obs.vehicle][1]
+
+    def _pose_key(self, img: _Img) -> int:
+        return ga.pose_key(img.slot)
+
+    def _new_slot(self, img: _Img) -> int:
+        img.slot = self.next_slot
+        self.next_slot += 1
+        return ga.pose_key(img.slot)
+
+    def _kind_nominal(self, img: _Img) -> Tuple[float, float, float, float]:
+        """(pitch_down_rad, tilt_sigma_rad, z_m, z_sigma_m) of the image's camera kind."""
+        c = self.cfg
+        if img.obs.kind == AERIAL:
+            return (np.radians(c.aerial_pitch_deg), np.radians(c.aerial_tilt_sigma_deg),
+                    c.ground_height_m + c.aerial_altitude_m, c.aerial_z_sigma_m)
+        return (np.radians(c.ground_pitch_deg), np.radians(c.ground_tilt_sigma_deg),
+                c.ground_height_m + c.ground_camera_height_m, c.ground_z_sigma_m)
+
+    def _prior_pose(self, img: _Img) -> np.ndarray:
+        p = img.prior
+        pitch, _, z, _ = self._kind_nominal(img)
+        T = np.eye(4)
+        T[:3, :3] = pr.nominal_rotation(p.yaw_rad, pitch)
+        T[:3, 3] = [p.x_m, p.y_m, z]
+        if p.gps_enu_m is not None:
+            T[2, 3] = float(np.asarray(p.gps_enu_m)[2])
+        return T
+
+    def _current_T(self, img: _Img) -> np.ndarray:
+        return self.graph.pose(self._pose_key(img))
+
+    def _registered(self) -> List[_Img]:
+        return [i for i in self.by_idx if i.state == REGISTERED]
+
+    def _weak_specs(self, img: _Img, key: int) -> List[FactorSpec]:
+        """Kind-specific weak roll/pitch and height prior (geo frame only)."""
+        pitch, tilt_sigma, z, z_sigma = self._kind_nominal(img)
+        g = pr.gravity_in_camera(pitch)
+        return [FactorSpec('tilt_z', (key,), {'g': g.tolist(), 'z': z, 'tilt_sigma': tilt_sigma,
+                                              'z_sigma': z_sigma})]
+
+    def _add_prior_factors(self, img: _Img, key: int, neighbors: List[_Img],
+                           apply: bool = True) -> List[FactorSpec]:
+        """x/y/yaw prior (weighted), GPS, relative yaw and motion to prior-holding neighbours."""
+        c, p = self.cfg, img.prior
+        specs: List[FactorSpec] = []
+        if p is None:
+            return specs
+        w = pr.prior_weight(c.alpha, img.n_map_matches)
+        if c.lambda_t > 0:
+            cov = p.covariance / (c.lambda_t * w)
+            specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
+                                                       'cov': cov.tolist()}))
+        if p.gps_enu_m is not None and p.gps_sigma_m is not None:
+            sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))
+            specs.append(FactorSpec('trans_prior', (key,),
+                                    {'xyz': np.asarray(p.gps_enu_m, float).tolist(),
+                                     'sigmas': sig.tolist()}))
+        for nb in neighbors:
+            q = nb.prior
+            if q is None or nb.slot is None:
+                continue
+            n_ij = self.tracks.num_matches(img.idx, nb.idx)
+            wij = pr.prior_weight(c.beta, n_ij)
+            nkey = self._pose_key(nb)
+            if c.lambda_R > 0:
+                sig = np.sqrt((p.covariance[2, 2] + q.covariance[2, 2]) / (c.lambda_R * wij))
+                specs.append(FactorSpec('rel_yaw', (nkey, key),
+                                        {'dyaw': pr.wrap(p.yaw_rad - q.yaw_rad),
+                                         'sigma': float(sig)}))
+            if c.lambda_m > 0:
+                cov2 = (p.covariance[:2, :2] + q.covariance[:2, :2]) / c.lambda_m
+                specs.append(FactorSpec('rel_xy', (key, nkey),
+                                        {'dxy': [p.x_m - q.x_m, p.y_m - q.y_m],
+                                         'cov': cov2.tolist()}))
+        if apply:
+            self.graph.update(specs, {})
+        return specs
+
+    # ------------------------------------------------------------------ step
+    def step(self) -> StepResult:
+        """Register what can be registered, place prior-only images, optimize."""
+        t0 = time.perf_counter()
+        res = StepResult()
+        try:
+            self._step(res)
+        except Exception:  # noqa: BLE001 - the mapper must survive any data
+            LOG.exception('mapper step failed; state kept')
+        res.duration_s = time.perf_counter() - t0
+        self.last_update_s = res.duration_s
+        res.changed = self._changed_poses()
+        return res
+
+    def _step(self, res: StepResult) -> None:
+        c = self.cfg
+        if not self.initialized:
+            self._try_initialize(res)
+        if self.initialized:
+            for _ in range(c.max_registrations_per_step):
+                if not self._register_next(res):
+                    break
+        self._place_prior_only(res)
+        if res.registered or res.prior_only:
+            self.graph.iterate(c.extra_updates)
+            self._cov_cache.clear()
+        if c.batch_every_n_images and res.registered and \
+                self.num_registrations // c.batch_every_n_images != \
+                (self.num_registrations - len(res.registered)) // c.batch_every_n_images:
+            self.graph.batch_refine(c.batch_max_iterations)
+        if not self.geo:
+            self._update_alignment()
+
+    # ------------------------------------------------------------------ initialization
+    def _init_candidates(self) -> List[Tuple[int, _Img, _Img]]:
+        c = self.cfg
+        out = []
+        for (a, b), m in self.tracks.pairs.items():
+            ia, ib = self.by_idx[a], self.by_idx[b]
+            if len(m) < c.init_min_inliers or REGISTERED in (ia.state, ib.state):
+                continue
+            if self.geo and (ia.prior is None or ib.prior is None):
+                continue
+            out.append((len(m), ia, ib))
+        out.sort(key=lambda x: (-x[0], x[1].idx, x[2].idx))
+        return out[:c.init_max_pairs]
+
+    def _try_initialize(self, res: StepResult) -> None:
+        c = self.cfg
+        for _, ia, ib in self._init_candidates():
+            m = self.tracks.matches(ia.idx, ib.idx)
+            uva, uvb = ia.obs.keypoints[m[:, 0]], ib.obs.keypoints[m[:, 1]]
+            cama = pc.camera(ia.cam_id, self._K(ia), ia.obs.width_px, ia.obs.height_px)
+            camb = pc.camera(ib.cam_id, self._K(ib), ib.obs.width_px, ib.obs.height_px)
+            rel = pc.relative_pose(uva, uvb, cama, camb, c.essential_max_error_px, c.seed)
+            if rel is None or rel[1].sum() < c.init_min_inliers:
+                continue
+            T_b_a, inl = rel
+            T_map_a, T_map_b = self._place_pair(ia, ib, T_b_a)
+            if self._init_with(ia, ib, T_map_a, T_map_b, m[inl], res):
+                return
+
+    def _place_pair(self, ia: _Img, ib: _Img, T_b_a: np.ndarray):  # noqa: N803
+        """Poses of the initial pair: geo frame from both priors, else a local frame."""
+        R_ba, t_ba = T_b_a[:3, :3], T_b_a[:3, 3]
+        C_b_in_a = -R_ba.T @ t_ba  # unit baseline
+        pitch_a, _, z_a, _ = self._kind_nominal(ia)
+        if not self.geo:
+            yaw = ia.prior.yaw_rad if ia.prior is not None else 0.0
+            Ra, Ca, s = pr.nominal_rotation(yaw, pitch_a), np.zeros(3), 1.0
+        else:
+            pa, pb = ia.prior, ib.prior
+            Ra = pr.nominal_rotation(pa.yaw_rad, pitch_a)
+            Ca = self._prior_pose(ia)[:3, 3]
+            d = Ra @ C_b_in_a
+            dxy = np.array([pb.x_m - pa.x_m, pb.y_m - pa.y_m])
+            n_d, n_p = np.linalg.norm(d[:2]), np.linalg.norm(dxy)
+            if n_d > 0.3 and n_p > 1e-3:
+                s = n_p / n_d
+                # rotate about z towards the prior baseline, weighted by the yaw and
+                # baseline-direction variances
+                delta = pr.wrap(np.arctan2(dxy[1], dxy[0]) - np.arctan2(d[1], d[0]))
+                var_dir = (np.trace(pa.covariance[:2, :2]) + np.trace(pb.covariance[:2, :2])) \
+                    / (2 * n_p ** 2)
+                var_yaw = pa.covariance[2, 2]
+                delta *= var_yaw / (var_yaw + var_dir)
+                cz, sz = np.cos(delta), np.sin(delta)
+                Ra = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]]) @ Ra
+            else:
+                zb = self._prior_pose(ib)[2, 3]
+                s = max(np.linalg.norm(np.r_[dxy, zb - Ca[2]]), 1e-3)
+        T_map_a = np.eye(4)
+        T_map_a[:3, :3], T_map_a[:3, 3] = Ra, Ca
+        T_map_b = np.eye(4)
+        T_map_b[:3, :3] = Ra @ R_ba.T
+        T_map_b[:3, 3] = Ca + s * Ra @ C_b_in_a
+        return T_map_a, T_map_b
+
+    def _init_with(self, ia, ib, T_map_a, T_map_b, m, res) -> bool:  # noqa: N803
+        c = self.cfg
+        Pa = projection_matrix(self._K(ia), T_map_a)
+        Pb = projection_matrix(self._K(ib), T_map_b)
+        centers = np.stack([T_map_a[:3, 3], T_map_b[:3, 3]])
+        pts = []
+        for qa, qb in m:
+            uv = np.stack([ia.obs.keypoints[qa], ib.obs.keypoints[qb]])
+            X = self._check_point(np.stack([Pa, Pb]), uv, centers)
+            if X is not None:
+                pts.append((qa, qb, X))
+        if len(pts) < c.init_min_inliers:
+            LOG.info('initial pair %s-%s: %d good points only', ia.obs.image_id,
+                     ib.obs.image_id, len(pts))
+            return False
+        ka, kb = self._new_slot(ia), self._new_slot(ib)
+        specs, vals = [], {ka: ga.pose3(T_map_a), kb: ga.pose3(T_map_b)}
+        for qa, qb, X in pts:
+            lm = self._new_landmark(vals, X)
+            specs += self._observe(lm, ia, qa, ka) + self._observe(lm, ib, qb, kb)
+        ia.n_map_matches = ib.n_map_matches = len(pts)
+        if self.geo:
+            specs += self._weak_specs(ia, ka) + self._weak_specs(ib, kb)
+            specs += self._add_prior_factors(ia, ka, [], apply=False)
+            ib.state = REGISTERED  # so that the relative terms see a
+            ia.state = REGISTERED
+            specs += self._add_prior_factors(ib, kb, [ia], apply=False)
+        else:
+            sig = c.gauge_sigma
+            specs.append(FactorSpec('pose_prior', (ka,), {'T': T_map_a.tolist(),
+                                                          'sigmas': [sig] * 6}))
+            specs.append(FactorSpec('trans_prior', (kb,), {'xyz': T_map_b[:3, 3].tolist(),
+                                                           'sigmas': [sig] * 3}))
+        ok = self._commit(specs, vals)
+        if not (self.graph.has(ka) and self.graph.has(kb)) or not ok:
+            LOG.warning('initial pair %s-%s rejected by the optimizer', ia.obs.image_id,
+                        ib.obs.image_id)
+            for img in (ia, ib):
+                img.state, img.slot = WAITING, None
+            return False
+        for img in (ia, ib):
+            img.state = REGISTERED
+            res.registered.append(img.obs.image_id)
+        self.num_registrations += 2
+        self.initialized = True
+        LOG.info('initialized from %s-%s with %d landmarks (%s frame)', ia.obs.image_id,
+                 ib.obs.image_id, len(pts), 'geo' if self.geo else 'local')
+        return True
+
+    # ------------------------------------------------------------------ landmarks
+    def _new_landmark(self, vals: dict, X: np.ndarray) -> int:
+        lm = self.next_lm
+        self.next_lm += 1
+        self._lm_table[lm] = {}
+        vals[ga.landmark_key(lm)] = np.asarray(X, dtype=float)
+        return lm
+
+    def _observe(self, lm: int, img: _Img, kp: int, pkey: int) -> List[FactorSpec]:
+        """Record that img's keypoint kp sees landmark lm; returns its reprojection factor."""
+        self._lm_table[lm][img.idx] = int(kp)
+        self.tracks.feat_lm[img.idx][kp] = lm
+        uv = img.obs.keypoints[kp]
+        return [FactorSpec('proj', (pkey, ga.landmark_key(lm)),
+                           {'uv': [float(uv[0]), float(uv[1])], 'cam': img.cam_id,
+                            'img': img.idx, 'kp': int(kp), 'lm': int(lm)})]
+
+    def _unobserve(self, lm: int, img_idx: int) -> None:
+        kp = self._lm_table.get(lm, {}).pop(img_idx, None)
+        if kp is not None and self.tracks.feat_lm[img_idx][kp] == lm:
+            self.tracks.feat_lm[img_idx][kp] = -1
+
+    def _check_point(self, Ps: np.ndarray, uv: np.ndarray, centers: np.ndarray,  # noqa: N803
+                     min_angle_deg: Optional[float] = None) -> Optional[np.ndarray]:
+        c = self.cfg
+        X = triangulate(Ps, uv)
+        if not np.all(np.isfinite(X)):
+            return None
+        ang = c.init_min_tri_angle_deg if min_angle_deg is None else min_angle_deg
+        if max_ray_angle_deg(centers, X) < ang:
+            return None
+        for P, u in zip(Ps, uv):
+            p, z = project(P, X[None])
+            if z[0] <= 0 or np.linalg.norm(p[0] - u) > c.max_reproj_px:
+                return None
+        return X
+
+    def _commit(self, specs: List[FactorSpec], vals: dict, remove=(), post: bool = True) -> bool:
+        """Send factors to iSAM2 and undo the bookkeeping of the ones it dropped."""
+        rebuilds = self.graph.num_rebuilds
+        ids = self.graph.update(specs, vals, remove, post)
+        self._cov_cache.clear()
+        dropped = [s for s, i in zip(specs, ids) if i is None]
+        if self.graph.num_rebuilds != rebuilds:
+            self._sync_with_graph()
+        if not dropped:
+            return True
+        for s in dropped:
+            if s.kind == 'proj':
+                self._unobserve(s.data['lm'], s.data['img'])
+        for lm in [lm for lm in self._lm_table
+                   if not self.graph.has(ga.landmark_key(lm))]:
+            for i in list(self._lm_table[lm]):
+                self._unobserve(lm, i)
+            del self._lm_table[lm]
+        return False
+
+    def _sync_with_graph(self) -> None:
+        """After a rebuild dropped variables: forget images and landmarks that are gone."""
+        for img in self.by_idx:
+            if img.slot is not None and not self.graph.has(self._pose_key(img)):
+                LOG.warning('image %s lost from the graph; waiting again', img.obs.image_id)
+                img.state, img.slot = WAITING, None
+        for lm in [lm for lm in self._lm_table if not self.graph.has(ga.landmark_key(lm))]:
+            for i in list(self._lm_table[lm]):
+                self._unobserve(lm, i)
+            del self._lm_table[lm]
+
+    # ------------------------------------------------------------------ registration
+    def _correspondences(self, img: _Img, reg: Dict[int, _Img]) -> Tuple[np.ndarray, np.ndarray]:
+        """2D-3D correspondences (keypoint, landmark) of an image through its matches."""
+        qs, lms = [], []
+        for other in self.tracks.neighbors.get(img.idx, {}):
+            if other not in reg:
+                continue
+            m = self.tracks.matches(img.idx, other)
+            lm = self.tracks.feat_lm[other][m[:, 1]]
+            ok = lm >= 0
+            qs.append(m[ok, 0])
+            lms.append(lm[ok])
+        if not qs:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        q, lm = np.concatenate(qs), np.concatenate(lms)
+        _, first = np.unique(q, return_index=True)
+        q, lm = q[first], lm[first]
+        _, first = np.unique(lm, return_index=True)
+        return q[first], lm[first]
+
+    def _weights(self, lms: np.ndarray) -> np.ndarray:
+        cap = self.cfg.nbv_track_len_cap
+        return np.array([min(len(self._lm_table[lm]), cap) / cap for lm in lms])
+
+    def _register_next(self, res: StepResult) -> bool:
+        """Next-best-view: score = sum_j w_j visible_j - lambda Unc, among PnP successes."""
+        c = self.cfg
+        reg = {i.idx: i for i in self._registered()}
+        cands = []
+        for img in self.by_idx:
+            if img.state == REGISTERED or not any(o in reg for o in
+                                                  self.tracks.neighbors.get(img.idx, {})):
+                continue
+            q, lm = self._correspondences(img, reg)
+            if len(q) < c.min_correspondences or (
+                    len(q) < 1.2 * img.failed_at and
+                    self.num_registrations < img.failed_reg + c.retry_after_registrations):
+                continue
+            cands.append((float(self._weights(lm).sum()), img, q, lm))
+        if not cands:
+            return False
+        cands.sort(key=lambda x: (-x[0], x[1].idx))
+        best = None
+        for _, img, q, lm in cands[:c.nbv_num_candidates]:
+            r = self._pnp(img, q, lm)
+            if r is None:
+                img.failed_at, img.failed_reg = len(q), self.num_registrations
+                continue
+            T, inl, unc = r
+            if not self._prior_agrees(img, T, res):
+                img.failed_at, img.failed_reg = len(q), self.num_registrations
+                continue
+            score = float(self._weights(lm[inl]).sum()) - c.nbv_lambda * unc
+            if best is None or score > best[0]:
+                best = (score, img, T, q[inl], lm[inl])
+        if best is None:
+            return False
+        _, img, T, q, lm = best
+        return self._register(img, T, q, lm, reg, res)
+
+    def _pnp(self, img: _Img, q: np.ndarray, lm: np.ndarray):
+        """Run PnP + RANSAC: (T_map_cam, inlier mask, Unc), None if it fails the checks."""
+        c = self.cfg
+        xyz = np.stack([self.graph.point(ga.landmark_key(j)) for j in lm])
+        cam = pc.camera(img.cam_id, self._K(img), img.obs.width_px, img.obs.height_px)
+        r = pc.absolute_pose(img.obs.keypoints[q], xyz, cam, c.pnp_max_error_px, c.seed)
+        if r is None:
+            return None
+        inl = r['inliers']
+        n = int(inl.sum())
+        if n < c.min_pnp_inliers or n < c.min_pnp_inlier_ratio * len(q):
+            LOG.debug('image %s: PnP %d/%d inliers', img.obs.image_id, n, len(q))
+            return None
+        T = np.linalg.inv(r['T_cam_world'])
+        cov = r['cov6']
+        unc = float(np.trace(cov[3:, 3:])) if cov is not None else 1.0 / n
+        return T, inl, unc
+
+    def _prior_agrees(self, img: _Img, T: np.ndarray, res: StepResult) -> bool:  # noqa: N803
+        p = img.prior
+        if p is None or not self.geo:
+            return True
+        e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
+        d2 = float(e @ np.linalg.solve(p.covariance, e))
+        if d2 <= self.cfg.max_prior_mahalanobis_sq:
+            return True
+        LOG.info('image %s: PnP pose disagrees with the prior (d^2 = %.1f); rejected',
+                 img.obs.image_id, d2)
+        self.num_rejected += 1
+        res.rejected.append(img.obs.image_id)
+        return False
+
+    def _register(self, img: _Img, T: np.ndarray, q: np.ndarray, lm: np.ndarray,  # noqa
+                  reg: Dict[int, _Img], res: StepResult) -> bool:
+        was = img.state
+        old_slot = img.slot
+        key = self._new_slot(img)
+        vals = {key: ga.pose3(T)}
+        specs: List[FactorSpec] = []
+        for kp, j in zip(q, lm):
+            specs += self._observe(int(j), img, int(kp), key)
+        img.n_map_matches = len(q)
+        img.state = REGISTERED
+        reg = dict(reg)
+        reg[img.idx] = img
+        specs += self._triangulate_new(img, T, reg, vals)
+        if self.geo:
+            specs += self._weak_specs(img, key)
+            nbs = [reg[o] for o in self.tracks.neighbors.get(img.idx, {})
+                   if o in reg and o != img.idx]
+            specs += self._add_prior_factors(img, key, nbs, apply=False)
+        self._commit(specs, vals)
+        if not self.graph.has(key):
+            LOG.warning('image %s: registration dropped by the optimizer', img.obs.image_id)
+            for j in list(self._lm_table):
+                self._unobserve(j, img.idx)
+            img.state, img.slot = was, old_slot
+            img.failed_at = len(q)
+            return False
+        self.num_registrations += 1
+        res.registered.append(img.obs.image_id)
+        self._filter_landmarks(key)
+        return True
+
+    def _triangulate_new(self, img: _Img, T: np.ndarray, reg: Dict[int, _Img],  # noqa: N803
+                         vals: dict) -> List[FactorSpec]:
+        """Triangulate tracks through img's unassigned matched keypoints; extend known ones."""
+        c = self.cfg
+        specs: List[FactorSpec] = []
+        table = self.tracks.feat_lm
+        cand = set()
+        for other in self.tracks.neighbors.get(img.idx, {}):
+            if other in reg:
+                m = self.tracks.matches(img.idx, other)
+                cand.update(m[table[other][m[:, 1]] < 0, 0].tolist())
+        poses = {img.idx: T}
+
+        def pose_of(i: int) -> np.ndarray:
+            if i not in poses:
+                poses[i] = self._current_T(self.by_idx[i])
+            return poses[i]
+
+        def key_of(i: int) -> int:
+            return ga.pose_key(self.by_idx[i].slot)
+
+        for kp in sorted(cand):
+            if table[img.idx][kp] >= 0:
+                continue
+            tr = self.tracks.component(feat(img.idx, kp), c.max_track_len)
+            if tr is None:
+                tr = self.tracks.direct(img.idx, kp, reg)
+            tr = {i: k for i, k in tr.items() if i in reg}
+            known = {int(table[i][k]) for i, k in tr.items() if table[i][k] >= 0}
+            free = {i: k for i, k in tr.items() if table[i][k] < 0}
+            if len(known) == 1:  # the track already has a landmark: extend it
+                lm = known.pop()
+                if lm not in self._lm_table:
+                    continue
+                X = self.graph.point(ga.landmark_key(lm)) if self.graph.has(
+                    ga.landmark_key(lm)) else None
+                if X is None:
+                    continue
+                for i, k in free.items():
+                    if i in self._lm_table[lm]:
+                        continue
+                    o = self.by_idx[i]
+                    P = projection_matrix(self._K(o), pose_of(i))
+                    p, z = project(P, X[None])
+                    if z[0] > 0 and np.linalg.norm(p[0] - o.obs.keypoints[k]) <= c.max_reproj_px:
+                        specs += self._observe(lm, o, k, key_of(i))
+                continue
+            if known or len(free) < 2 or img.idx not in free:
+                continue
+            ids = sorted(free)
+            Ps = np.stack([projection_matrix(self._K(self.by_idx[i]), pose_of(i)) for i in ids])
+            uv = np.stack([self.by_idx[i].obs.keypoints[free[i]] for i in ids])
+            centers = np.stack([pose_of(i)[:3, 3] for i in ids])
+            X = self._check_point(Ps, uv, centers, c.min_tri_angle_deg)
+            if X is None:
+                continue
+            lm = self._new_landmark(vals, X)
+            for i in ids:
+                specs += self._observe(lm, self.by_idx[i], free[i], key_of(i))
+        return specs
+
+    def _filter_landmarks(self, key: int) -> None:
+        """Drop observations of landmarks seen by pose ``key`` with a large reprojection error.
+
+        A pose keeps at least ``min_pnp_inliers // 2`` observations; a landmark left with fewer
+        than two observations is retired (its factors replaced by a weak point prior).
+        """
+        c = self.cfg
+        bad: Dict[int, List[int]] = {}  # lm -> bad spec ids
+        sids = []
+        for sid in self.graph.specs_of(key):
+            s = self.graph.specs[sid]
+            if s.kind == 'proj':
+                sids += [i for i in self.graph.specs_of(s.keys[1])
+                         if self.graph.specs[i].kind == 'proj']
+        errs = self._reproj_errors(sids)
+        for sid, e in zip(sids, errs):
+            if e > c.max_reproj_px:
+                bad.setdefault(self.graph.specs[sid].data['lm'], []).append(sid)
+        if not bad:
+            return
+        n_pose: Dict[int, int] = {}
+        add, remove = [], []
+        keep_min = max(c.min_pnp_inliers // 2, 3)
+        for lm, sids in bad.items():
+            lkey = ga.landmark_key(lm)
+            proj = [i for i in self.graph.specs_of(lkey) if self.graph.specs[i].kind == 'proj']
+            dying = len(proj) - len(sids) < 2
+            drop = proj if dying else sids
+            pkeys = [self.graph.specs[i].keys[0] for i in drop]
+            for pk in pkeys:
+                n_pose.setdefault(pk, self._num_proj(pk))
+            if any(n_pose[pk] - 1 < keep_min for pk in pkeys):
+                continue
+            for pk in pkeys:
+                n_pose[pk] -= 1
+            remove += drop
+            for i in drop:
+                self._unobserve(lm, self.graph.specs[i].data['img'])
+            if dying:
+                remove += [i for i in self.graph.specs_of(lkey) if i not in drop]
+                add.append(FactorSpec('point_prior', (lkey,),
+                                      {'xyz': self.graph.point(lkey).tolist(), 'sigma': 1e3}))
+                self._lm_table.pop(lm, None)
+        if remove:
+            self._commit(add, {}, sorted(set(remove)), post=False)
+
+    def _num_proj(self, pkey: int) -> int:
+        return sum(self.graph.specs[i].kind == 'proj' for i in self.graph.specs_of(pkey))
+
+    def _reproj_errors(self, sids: List[int]) -> np.ndarray:
+        """Reprojection errors (px) of projection specs, vectorized (inf behind the camera)."""
+        if not sids:
+            return np.zeros(0)
+        specs = [self.graph.specs[i] for i in sids]
+        pose_cache: Dict[int, np.ndarray] = {}
+        Ts = []
+        for s in specs:
+            k = s.keys[0]
+            if k not in pose_cache:
+                pose_cache[k] = self.graph.pose(k)
+            Ts.append(pose_cache[k])
+        T = np.stack(Ts)
+        X = np.stack([self.graph.point(s.keys[1]) for s in specs])
+        K = np.stack([self._K(self.by_idx[s.data['img']]) for s in specs])
+        uv = np.array([s.data['uv'] for s in specs])
+        Xc = np.einsum('nji,nj->ni', T[:, :3, :3], X - T[:, :3, 3])
+        z = Xc[:, 2]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            p = np.stack([K[:, 0, 0] * Xc[:, 0] / z + K[:, 0, 2],
+                          K[:, 1, 1] * Xc[:, 1] / z + K[:, 1, 2]], axis=1)
+        e = np.linalg.norm(p - uv, axis=1)
+        e[~(z > 0)] = np.inf
+        return e
+
+    def _reproj_error(self, s: FactorSpec) -> float:
+        img = self.by_idx[s.data['img']]
+        P = projection_matrix(self._K(img), self.graph.pose(s.keys[0]))
+        p, z = project(P, self.graph.point(s.keys[1])[None])
+        if z[0] <= 0:
+            return float('inf')
+        return float(np.linalg.norm(p[0] - np.array(s.data['uv'])))
+
+    # ------------------------------------------------------------------ prior-only
+    def _place_prior_only(self, res: StepResult) -> None:
+        """Images that could not register but have a prior are placed from it alone."""
+        specs, vals = [], {}
+        for img in self.by_idx:
+            if img.state != WAITING:
+                continue
+            img.steps_waited += 1
+            if img.prior is None or img.steps_waited <= self.cfg.prior_only_after_steps:
+                continue
+            img.state = PRIOR_ONLY
+            res.prior_only.append(img.obs.image_id)
+            if not self.geo:
+                continue
+            key = self._new_slot(img)
+            vals[key] = ga.pose3(self._prior_pose(img))
+            img.n_map_matches = 0
+            specs += self._weak_specs(img, key)
+            specs += self._add_prior_factors(img, key, [], apply=False)
+        if specs:
+            self._commit(specs, vals)
+
+    # ------------------------------------------------------------------ Variant A alignment
+    def _update_alignment(self) -> None:
+        """Fit the local map to the priors/GPS by a similarity (Variant A)."""
+        c = self.cfg
+        src, dst, dst3, imgs = [], [], [], []
+        for img in self._registered():
+            p = img.prior
+            if p is None:
+                continue
+            imgs.append(img)
+            src.append(self._current_T(img)[:3, 3])
+            dst.append([p.x_m, p.y_m])
+            dst3.append(None if p.gps_enu_m is None else np.asarray(p.gps_enu_m, float))
+        if len(src) < c.align_min_priors:
+            return
+        src, dst = np.array(src), np.array(dst)
+        if np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean()) < c.align_min_spread_m:
+            return
+        if all(d is not None for d in dst3):
+            self.alignment = pr.umeyama(src, np.array(dst3))
+            return
+        # without GPS heights: ground cameras sit at a known height above the terrain, so
+        # they give 3D targets; the similarity from them is applied to the whole map
+        ground = [n for n, i in enumerate(imgs) if i.obs.kind != AERIAL]
+        if len(ground) >= c.align_min_priors:
+            z_nom = np.array([self._kind_nominal(imgs[n])[2] for n in ground])
+            tgt = np.column_stack([dst[ground], z_nom])
+            if np.linalg.matrix_rank(tgt - tgt.mean(0), tol=1.0) >= 2:
+                self.alignment = pr.umeyama(src[ground], tgt)
+                return
+        # horizontal similarity (the local map is levelled by its nominal first pose); the
+        # height offset comes from the kinds' nominal heights
+        s, R2, t2 = pr.umeyama(src[:, :2], dst)
+        R = np.eye(3)
+        R[:2, :2] = R2
+        z_nom = np.array([self._kind_nominal(i)[2] for i in imgs])
+        tz = float(np.mean(z_nom - s * src[:, 2]))
+        self.alignment = (s, R, np.r_[t2, tz])
+
+    # ------------------------------------------------------------------ outputs
+    def _pose_of(self, img: _Img, with_cov: bool) -> Optional[PoseResult]:
+        if img.state == PRIOR_ONLY and not self.geo:
+            T = self._prior_pose(img)
+            cov = None
+            if with_cov:
+                _, tilt, _, zs = self._kind_nominal(img)
+                pc3 = img.prior.covariance
+                cov = np.diag([0, 0, zs ** 2, tilt ** 2, tilt ** 2, 0.0])
+                cov[np.ix_([0, 1, 5], [0, 1, 5])] = pc3
+            return PoseResult(T, cov, PRIOR_ONLY, 0)
+        if img.slot is None or img.state not in (REGISTERED, PRIOR_ONLY):
+            return None
+        key = self._pose_key(img)
+        if not self.graph.has(key):
+            return None
+        T = self._current_T(img)
+        cov = None
+        if with_cov:
+            if key not in self._cov_cache:
+                m = self.graph.marginal(key)
+                self._cov_cache[key] = None if m is None else ga.pose_cov_to_ros(m, T[:3, :3])
+            cov = self._cov_cache[key]
+        if not self.geo and self.alignment is not None:
+            s, R, t = self.alignment
+            T2 = np.eye(4)
+            T2[:3, :3] = R @ T[:3, :3]
+            T2[:3, 3] = s * R @ T[:3, 3] + t
+            if cov is not None:
+                A = np.zeros((6, 6))
+                A[:3, :3], A[3:, 3:] = s * R, R
+                cov = A @ cov @ A.T
+            T = T2
+        return PoseResult(T, cov, img.state, self._num_proj(key))
+
+    def poses(self, with_covariance: Optional[bool] = None) -> Dict[Hashable, PoseResult]:
+        """Every placed image's pose (map frame; local frame in Variant A until aligned)."""
+        wc = self.cfg.compute_covariance if with_covariance is None else with_covariance
+        out = {}
+        for img in self.by_idx:
+            r = self._pose_of(img, wc)
+            if r is not None:
+                out[img.obs.image_id] = r
+        return out
+
+    def _changed_poses(self, tol_m: float = 1e-3) -> Dict[Hashable, PoseResult]:
+        out = {}
+        for img_id, r in self.poses(with_covariance=False).items():
+            old = self._reported.get(img_id)
+            if old is None or np.abs(old - r.T_map_cam).max() > tol_m:
+                self._reported[img_id] = r.T_map_cam
+                out[img_id] = r
+        if self.cfg.compute_covariance:
+            for img_id in out:
+                full = self._pose_of(self.images[img_id], True)
+                out[img_id] = full if full is not None else out[img_id]
+        return out
+
+    def landmarks(self) -> np.ndarray:
+        """Return the active landmark positions, shape (P, 3), in the map frame."""
+        if not self.landmarks_table():
+            return np.zeros((0, 3))
+        X = np.stack([self.graph.point(ga.landmark_key(lm)) for lm in self.landmarks_table()])
+        if not self.geo and self.alignment is not None:
+            s, R, t = self.alignment
+            X = s * X @ R.T + t
+        return X
+
+    def landmarks_table(self) -> Dict[int, Dict[int, int]]:
+        """Landmark id -> {image index: keypoint index}."""
+        return self._lm_table
+
+    def mean_reprojection_px(self) -> float:
+        """Mean reprojection error over all observations (px)."""
+        errs = self._reproj_errors([i for i, s in self.graph.specs.items() if s.kind == 'proj'])
+        errs = errs[np.isfinite(errs)]
+        return float(np.mean(errs)) if len(errs) else float('nan')
+
+    def status(self) -> Dict[str, object]:
+        """Return counts and state for the MapperStatus message."""
+        states = [i.state for i in self.by_idx]
+        if not self.initialized:
+            state = 'waiting_for_init'
+        elif self.geo:
+            state = 'mapping_geo'
+        else:
+            state = 'mapping_aligned' if self.alignment is not None else 'mapping_local'
+        return {'received': len(self.by_idx), 'registered': states.count(REGISTERED),
+                'prior_only': states.count(PRIOR_ONLY), 'rejected': self.num_rejected,
+                'waiting': states.count(WAITING), 'landmarks': len(self._lm_table),
+                'mean_reprojection_px': self.mean_reprojection_px(),
+                'last_update_s': self.last_update_s, 'state': state,
+                'gtsam_failures': self.graph.num_failures}
+
+    def save(self, directory) -> None:
+        """Save as a COLMAP model plus what rebuilds the graph (see persistence)."""
+        from cvdsfm_ros.core.mapping import persistence
+        persistence.save(self, directory)
+
+    @staticmethod
+    def load(directory, config: Optional[MapperConfig] = None) -> 'Mapper':
+        """Load a map saved by :meth:`save`; mapping can continue."""
+        from cvdsfm_ros.core.mapping import persistence
+        return persistence.load(directory, config)

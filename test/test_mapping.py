@@ -1,0 +1,367 @@
+"""Incremental mapper on synthetic correspondences (no rendering): geo frame, faults, I/O."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
+
+import gtsam
+import numpy as np
+import pytest
+
+from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.mapping import (ImageObservation, Mapper, MapperConfig,
+                                     PriorObservation)
+from cvdsfm_ros.core.mapping import priors as pr
+from cvdsfm_ros.core.mapping.graph import FactorSpec
+from cvdsfm_ros.core.types import AERIAL, GROUND, Intrinsics, yaw_of_rotation
+
+W, H = 640, 480
+
+
+@dataclass
+class Problem:
+    """Synthetic images, priors and matches with ground truth."""
+
+    images: List[ImageObservation]
+    priors: Dict[int, PriorObservation]
+    matches: List[Tuple[int, int, np.ndarray, np.ndarray]]
+    T_gt: Dict[int, np.ndarray]
+    points: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+def _project(T, K, X):
+    R, t = T[:3, :3], T[:3, 3]
+    Xc = (X - t) @ R
+    z = Xc[:, 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        uv = Xc[:, :2] / z[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return uv, z
+
+
+def make_problem(n_ground: int = 30, n_aerial: int = 12, n_points: int = 6000, seed: int = 0,
+                 noise_px: float = 0.5, outlier_frac: float = 0.0, sigma_xy_m: float = 1.0,
+                 sigma_yaw_rad: float = np.radians(2.0), max_pairs_per_image: int = 12,
+                 min_shared: int = 30, radius_m: float = 30.0) -> Problem:
+    """Random points in 100 m x 100 m; ground cameras at 2 m (forward), aerial at 40-80 m.
+
+    With ``radius_m`` > 35 the world grows for benchmarks: the ground loop has that radius,
+    points fill a 100 m wide ring around it and the drones fly over the ring.
+    """
+    rng = np.random.default_rng(seed)
+    big = radius_m > 35
+    if big:
+        ang = rng.uniform(0, 2 * np.pi, n_points)
+        rad = radius_m + rng.uniform(-50, 50, n_points)
+        X = np.column_stack([50 + rad * np.cos(ang), 50 + rad * np.sin(ang),
+                             rng.exponential(2.0, n_points).clip(0, 15)])
+    else:
+        X = np.column_stack([rng.uniform(0, 100, n_points), rng.uniform(0, 100, n_points),
+                             rng.exponential(2.0, n_points).clip(0, 15)])
+    intr = Intrinsics.default_for(W, H)
+    K = intr.K
+    ground, aerial = [], []
+    for i in range(n_ground):  # forward along an arc, 2.5 m apart
+        a = i * 2.5 / radius_m
+        c = np.array([50 + radius_m * np.cos(a), 50 + radius_m * np.sin(a), 2.0])
+        yaw = a + np.pi / 2 + 0.3 + rng.normal(0, 0.05)
+        T = np.eye(4)
+        T[:3, :3] = pr.nominal_rotation(yaw, np.radians(rng.normal(3, 2)))
+        T[:3, 3] = c
+        ground.append(T)
+    for i in range(n_aerial):  # drones above the area, nadir to oblique
+        if big:  # over the ring, following the ground loop
+            a = 2 * np.pi * i / n_aerial + rng.normal(0, 0.02)
+            r = radius_m + rng.normal(0, 10)
+            c = np.array([50 + r * np.cos(a), 50 + r * np.sin(a), rng.uniform(40, 80)])
+        else:
+            c = np.array([rng.uniform(20, 80), rng.uniform(20, 80), rng.uniform(40, 80)])
+        T = np.eye(4)
+        T[:3, :3] = pr.nominal_rotation(rng.uniform(-np.pi, np.pi),
+                                        np.radians(rng.uniform(60, 90)))
+        T[:3, 3] = c
+        aerial.append(T)
+    # interleave the two streams by time
+    T_gt, kinds = [], []
+    ga_, aa = list(ground), list(aerial)
+    every = max(1, int(round((n_ground + n_aerial) / max(n_aerial, 1))))
+    k = 0
+    while ga_ or aa:
+        if aa and (k % every == every - 1 or not ga_):
+            T_gt.append(aa.pop(0))
+            kinds.append(AERIAL)
+        else:
+            T_gt.append(ga_.pop(0))
+            kinds.append(GROUND)
+        k += 1
+    images, priors, vis = [], {}, []
+    for i, (T, kind) in enumerate(zip(T_gt, kinds)):
+        uv, z = _project(T, K, X)
+        ok = (z > 0.5) & (z < 90) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & \
+            (uv[:, 1] < H)
+        ids = np.flatnonzero(ok)
+        perm = rng.permutation(len(ids))
+        ids = ids[perm]
+        kp = uv[ids] + rng.normal(0, noise_px, (len(ids), 2))
+        vis.append({int(p): j for j, p in enumerate(ids)})
+        images.append(ImageObservation(i, 'car0' if kind == GROUND else 'drone0', kind,
+                                       i * 100_000_000, None if i % 2 else intr, W, H, kp))
+        yaw = yaw_of_rotation(T[:3, :3])
+        cov = np.diag([sigma_xy_m ** 2, sigma_xy_m ** 2, sigma_yaw_rad ** 2])
+        noise = rng.multivariate_normal(np.zeros(3), cov)
+        priors[i] = PriorObservation(i, T[0, 3] + noise[0], T[1, 3] + noise[1],
+                                     yaw + noise[2], cov, 0.8)
+    matches = []
+    n = len(images)
+    for i in range(n):
+        shared = []
+        for j in range(i):
+            common = set(vis[i]) & set(vis[j])
+            if len(common) >= min_shared:
+                shared.append((len(common), j, common))
+        shared.sort(key=lambda s: -s[0])
+        for _, j, common in shared[:max_pairs_per_image]:
+            pts = sorted(common)
+            idx = np.array([[vis[j][p], vis[i][p]] for p in pts])
+            n_out = int(round(outlier_frac * len(idx)))
+            if n_out:
+                bad = rng.choice(len(idx), n_out, replace=False)
+                idx[bad, 1] = rng.integers(0, len(images[i].keypoints), n_out)
+            matches.append((j, i, idx, np.ones(len(idx), bool)))
+    return Problem(images, priors, matches, {i: T for i, T in enumerate(T_gt)}, X)
+
+
+def feed(m: Mapper, prob: Problem, with_priors: bool = True, skip: Tuple[int, ...] = (),
+         step_every: int = 1) -> None:
+    """Online order: image i, its prior, its matches to earlier images, then step()."""
+    by_new: Dict[int, list] = {}
+    for a, b, idx, mask in prob.matches:
+        by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
+    for k, im in enumerate(prob.images):
+        i = im.image_id
+        m.add_image(im)
+        if with_priors:
+            m.add_prior(prob.priors[i])
+        for a, b, idx, mask in by_new.get(i, []):
+            if a in skip or b in skip:
+                continue
+            m.add_matches(a, b, idx, mask)
+        if (k + 1) % step_every == 0:
+            m.step()
+    for _ in range(2):
+        m.step()
+
+
+def position_errors(m: Mapper, prob: Problem, mode: Optional[str] = 'registered'):
+    """Per-image position error (m) of the mapper's poses."""
+    out = {}
+    for i, r in m.poses(with_covariance=False).items():
+        if mode is None or r.mode == mode:
+            out[i] = float(np.linalg.norm(r.T_map_cam[:3, 3] - prob.T_gt[i][:3, 3]))
+    return out
+
+
+def _aligned_errors(m: Mapper, prob: Problem) -> np.ndarray:
+    """Position errors after a similarity alignment of the registered poses to the truth."""
+    poses = m.poses(with_covariance=False)
+    ids = sorted(i for i, r in poses.items() if r.mode == 'registered')
+    src = np.array([poses[i].T_map_cam[:3, 3] for i in ids])
+    dst = np.array([prob.T_gt[i][:3, 3] for i in ids])
+    s, R, t = pr.umeyama(src, dst)
+    return np.linalg.norm(s * src @ R.T + t - dst, axis=1)
+
+
+def _retract(T, xi):
+    return (gtsam.Pose3(T) * gtsam.Pose3.Expmap(xi)).matrix()
+
+
+def _num_jac(f, T, eps=1e-6):
+    e0 = f(T)
+    J = np.zeros((len(e0), 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        J[:, k] = (f(_retract(T, d)) - f(_retract(T, -d))) / (2 * eps)
+    return J
+
+
+def test_partial_prior_factor_error_and_jacobians():
+    """x/y/yaw, tilt/z and relative-yaw errors match finite differences; yaw as in types."""
+    rng = np.random.default_rng(3)
+    for pitch in (0.0, 0.4, 1.2, np.pi / 2):
+        T = np.eye(4)
+        T[:3, :3] = pr.nominal_rotation(rng.uniform(-3, 3), pitch)
+        T[:3, 3] = rng.normal(0, 10, 3)
+        assert abs(pr.wrap(pr.camera_yaw(T[:3, :3]) - yaw_of_rotation(T[:3, :3]))) < 1e-6
+        T = _retract(T, rng.normal(0, 0.05, 6))  # some roll too
+        x0, y0, yaw0 = 1.0, -2.0, 0.3
+        e, J = pr.xy_yaw_error(T, x0, y0, yaw0, True)
+        assert np.allclose(e[:2], T[:2, 3] - [x0, y0])
+        Jn = _num_jac(lambda A: pr.xy_yaw_error(A, x0, y0, yaw0)[0], T)
+        assert np.allclose(J, Jn, atol=1e-5), (J, Jn)
+        g0 = pr.gravity_in_camera(0.3)
+        _, J = pr.tilt_z_error(T, g0, 2.0, True)
+        assert np.allclose(J, _num_jac(lambda A: pr.tilt_z_error(A, g0, 2.0)[0], T), atol=1e-5)
+        T2 = _retract(T, rng.normal(0, 0.3, 6))
+        _, Ji, Jj = pr.rel_yaw_error(T, T2, 0.1, True)
+        assert np.allclose(Ji, _num_jac(lambda A: pr.rel_yaw_error(A, T2, 0.1)[0], T),
+                           atol=1e-5)
+        assert np.allclose(Jj, _num_jac(lambda A: pr.rel_yaw_error(T, A, 0.1)[0], T2),
+                           atol=1e-5)
+    # the CustomFactor inside gtsam: whitened error and linearization agree with the above
+    key = gtsam.symbol('x', 0)
+    cov = np.diag([4.0, 1.0, 0.01])
+    f = pr.xy_yaw_factor(key, 1.0, -2.0, 0.3, cov)
+    v = gtsam.Values()
+    v.insert(key, gtsam.Pose3(T))
+    e, J = pr.xy_yaw_error(T, 1.0, -2.0, 0.3, True)
+    assert f.error(v) == pytest.approx(0.5 * e @ np.linalg.solve(cov, e), rel=1e-9)
+    A, b = f.linearize(v).jacobian()
+    L = np.linalg.cholesky(np.linalg.inv(cov)).T
+    assert np.allclose(np.abs(A), np.abs(L @ J), atol=1e-8)
+
+
+def test_covariance_conversion_matches_sampling():
+    """Body [rot, trans] marginal -> ROS (x, y, z, rx, ry, rz) in the map frame."""
+    rng = np.random.default_rng(1)
+    T = _retract(np.eye(4), np.r_[0.3, -1.0, 2.0, 5.0, 1.0, -3.0])
+    A = rng.normal(0, 1, (6, 6))
+    cov_body = (A @ A.T + np.eye(6)) * 1e-5
+    xi = rng.multivariate_normal(np.zeros(6), cov_body, 20000)
+    samples = []
+    for x in xi:
+        Ts = _retract(T, x)
+        rot = gtsam.Rot3.Logmap(gtsam.Rot3(Ts[:3, :3] @ T[:3, :3].T))  # map-frame rotation vector
+        samples.append(np.r_[Ts[:3, 3] - T[:3, 3], rot])
+    emp = np.cov(np.array(samples).T)
+    conv = ga.pose_cov_to_ros(cov_body, T[:3, :3])
+    assert np.allclose(conv, emp, atol=0.05 * np.abs(conv).max())
+    # and a naive copy (no reorder) would be wrong
+    assert not np.allclose(cov_body, emp, atol=0.05 * np.abs(conv).max())
+
+
+@pytest.fixture(scope='module')
+def full_run():
+    """Run the full system on 30 ground + 10 aerial images plus one without matches."""
+    prob = make_problem(n_ground=30, n_aerial=10, n_points=2500, seed=0)
+    lonely = len(prob.images) - 5
+    m = Mapper(MapperConfig())
+    feed(m, prob, skip=(lonely,))
+    return m, prob, lonely
+
+
+def test_full_system_poses_in_geo_frame(full_run):
+    """With priors the registered poses come out in the ENU frame, mean error < 0.5 m."""
+    m, prob, lonely = full_run
+    st = m.status()
+    assert st['state'] == 'mapping_geo'
+    assert st['registered'] >= 0.9 * (len(prob.images) - 1)
+    err = position_errors(m, prob)
+    assert np.mean(list(err.values())) < 0.5, err
+    assert st['mean_reprojection_px'] < 1.0
+    assert st['landmarks'] > 500 and len(m.landmarks()) == st['landmarks']
+    # reported covariances are honest-ish: errors mostly within 3 sigma
+    poses = m.poses()
+    z = [err[i] / np.sqrt(np.trace(poses[i].cov6[:3, :3])) for i in err]
+    assert np.mean(np.array(z) < 3.0) > 0.9
+
+
+def test_image_without_matches_is_prior_only(full_run):
+    """No matches -> placed from its prior, mode prior_only, larger covariance."""
+    m, prob, lonely = full_run
+    poses = m.poses()
+    r = poses[lonely]
+    assert r.mode == 'prior_only' and r.num_observations == 0
+    p = prob.priors[lonely]
+    assert np.allclose(r.T_map_cam[:2, 3], [p.x_m, p.y_m], atol=0.3)
+    reg = [np.trace(q.cov6[:2, :2]) for q in poses.values() if q.mode == 'registered']
+    assert np.trace(r.cov6[:2, :2]) > max(reg)
+    assert np.all(np.linalg.eigvalsh(r.cov6) > 0)
+
+
+def test_variant_a_local_map_then_sim3():
+    """Without prior factors: a local map, Sim(3)-aligned to the priors for output."""
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=1)
+    m = Mapper(MapperConfig(use_prior_factors=False))
+    feed(m, prob)
+    assert m.status()['state'] == 'mapping_aligned'
+    assert m.status()['registered'] >= 0.9 * len(prob.images)
+    assert np.mean(_aligned_errors(m, prob)) < 0.2
+    assert np.mean(list(position_errors(m, prob).values())) < 1.0  # own alignment to priors
+
+
+def test_outlier_matches_do_not_break_it():
+    """20% wrong matches marked as inliers: still registered, accurate."""
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2, outlier_frac=0.2)
+    m = Mapper(MapperConfig())
+    feed(m, prob)
+    st = m.status()
+    assert st['registered'] >= 0.8 * len(prob.images)
+    assert np.mean(list(position_errors(m, prob).values())) < 0.7
+    assert np.median(_aligned_errors(m, prob)) < 0.2
+
+
+def test_gtsam_exception_is_caught_and_mapping_continues():
+    """A landmark seen once makes iSAM2 throw; its factors are dropped, mapping goes on."""
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=4)
+    m = Mapper(MapperConfig())
+    half = Problem(prob.images[:12], prob.priors, [x for x in prob.matches if max(x[:2]) < 12],
+                   prob.T_gt, prob.points)
+    feed(m, half)
+    n0 = m.status()['registered']
+    assert n0 >= 8
+    img = m.images[0]
+    bad = FactorSpec('proj', (ga.pose_key(img.slot), ga.landmark_key(10 ** 6)),
+                     {'uv': [320.0, 240.0], 'cam': img.cam_id, 'img': 0, 'kp': 0,
+                      'lm': 10 ** 6})
+    ids = m.graph.update([bad], {ga.landmark_key(10 ** 6): np.array([50.0, 50.0, 1.0])})
+    assert ids == [None] and m.graph.num_failures >= 1
+    assert not m.graph.has(ga.landmark_key(10 ** 6))
+    rest = Problem(prob.images[12:], prob.priors, [x for x in prob.matches if max(x[:2]) >= 12],
+                   prob.T_gt, prob.points)
+    feed(m, rest)
+    assert m.status()['registered'] > n0
+    assert np.mean(list(position_errors(m, prob).values())) < 0.7
+
+
+def test_save_load_round_trip_then_continue(tmp_path):
+    """Save as COLMAP model + graph, load, same poses, keep registering."""
+    from cvdsfm_ros.core.adapters import pycolmap_adapter as pc
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=5)
+    m = Mapper(MapperConfig())
+    first = Problem(prob.images[:14], prob.priors,
+                    [x for x in prob.matches if max(x[:2]) < 14], prob.T_gt, prob.points)
+    feed(m, first)
+    before = m.poses(with_covariance=False)
+    m.save(tmp_path / 'map')
+    rec = pc.read_model(tmp_path / 'map' / 'colmap')
+    assert rec.num_reg_images() == m.status()['registered']
+    assert rec.num_points3D() > 100
+    m2 = Mapper.load(tmp_path / 'map')
+    after = m2.poses(with_covariance=False)
+    assert set(after) == set(before)
+    for i in before:  # loading re-solves once from the saved estimate: mm-level moves
+        assert np.allclose(after[i].T_map_cam, before[i].T_map_cam, atol=0.02)
+        assert after[i].mode == before[i].mode
+    assert m2.status()['landmarks'] == m.status()['landmarks']
+    rest = Problem(prob.images[14:], prob.priors,
+                   [x for x in prob.matches if max(x[:2]) >= 14], prob.T_gt, prob.points)
+    feed(m2, rest)
+    assert m2.status()['registered'] >= 0.85 * len(prob.images)
+    assert np.mean(list(position_errors(m2, prob).values())) < 0.7
+
+
+def test_bad_input_is_refused_without_raising():
+    """Wrong shapes, unknown images, bad covariances: logged and ignored; step never raises."""
+    m = Mapper(MapperConfig())
+    assert not m.add_image(ImageObservation(1, 'v', 'submarine', 0, None, 640, 480,
+                                            np.zeros((3, 2))))
+    assert m.add_image(ImageObservation(1, 'v', GROUND, 0, None, 640, 480, np.zeros((3, 2))))
+    assert not m.add_image(ImageObservation(1, 'v', GROUND, 0, None, 640, 480,
+                                            np.zeros((3, 2))))
+    assert not m.add_prior(PriorObservation(1, 0.0, 0.0, 0.0, -np.eye(3)))
+    assert not m.add_matches(1, 2, np.zeros((4, 2)), np.ones(3, bool))
+    assert m.add_matches(1, 2, np.array([[0, 0], [99, 1]]))  # image 2 may come later
+    r = m.step()
+    assert r.registered == [] and m.status()['state'] == 'waiting_for_init'
