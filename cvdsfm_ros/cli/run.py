@@ -122,7 +122,11 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
         pipe.mapper.save(out / 'model')
     except Exception as e:  # noqa: BLE001 - the poses are written already
         print(f'cvdsfm run: warning: saving the COLMAP model failed: {e}', file=sys.stderr)
-    reproj = pipe.mapper.mean_reprojection_px()
+    try:
+        reproj = pipe.mapper.mean_reprojection_px()
+    except Exception as e:  # noqa: BLE001 - report without it rather than lose the run
+        print(f'cvdsfm run: warning: no reprojection error: {e}', file=sys.stderr)
+        reproj = float('nan')
     report = evaluate(estimates, ds, reprojection_px=reproj if np.isfinite(reproj) else None)
     meta = {'method': 'cvdsfm' + (' (Variant A: no cross-view prior)' if args.no_prior else ''),
             'features': args.features, 'gps_input': gps_text, 'images': len(frames),

@@ -196,16 +196,20 @@ class MapperNode(Node):
             self.dirty = False
             try:
                 changed = self.mapper.step().changed
+                poses = self.mapper.poses()
             except Exception as e:  # noqa: BLE001 - the node never dies on data
                 self.get_logger().error(f'mapper step failed: {e}')
                 return
-            poses = self.mapper.poses()
         self._publish_poses(poses, changed)
         now = time.monotonic()
         if now - self.last_points_s >= self.cfg.points_period_s:
             self.last_points_s = now
-            with self.lock:
-                pts = self.mapper.landmarks()
+            try:
+                with self.lock:
+                    pts = self.mapper.landmarks()
+            except Exception as e:  # noqa: BLE001
+                self.get_logger().error(f'landmarks unavailable: {e}')
+                return
             self.points_pub.publish(points_to_cloud(
                 pts, self.datum.map_frame, self.get_clock().now().to_msg()))
 
@@ -279,8 +283,11 @@ class MapperNode(Node):
             s.state, s.message = 'not_built', 'mapping core not installed'
             s.mean_reprojection_error_px = float('nan')
         else:
-            with self.lock:
-                st = dict(self.mapper.status())
+            try:
+                with self.lock:
+                    st = dict(self.mapper.status())
+            except Exception as e:  # noqa: BLE001 - the node never dies on data
+                st = {'state': 'degraded', 'message': f'status unavailable: {e}'}
             s.images_received = int(st.get('received', 0))
             s.images_registered = int(st.get('registered', 0))
             s.images_prior_only = int(st.get('prior_only', 0))

@@ -17,7 +17,8 @@ LOG = logging.getLogger(__name__)
 
 #: exceptions GTSAM raises on degenerate systems (IndeterminantLinearSystemException,
 #: CheiralityException both arrive as RuntimeError subclasses in the wheel)
-GTSAM_ERRORS = (RuntimeError, ValueError)
+# IndexError: a key missing from the Bayes tree (e.g. marginals of a variable just removed).
+GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
 
 
 def pose_key(slot: int) -> int:

@@ -128,6 +128,14 @@ PRESETS: Dict[str, SynthConfig] = {
         ground_width_px=320, ground_height_px=240, drone_width_px=320, drone_height_px=240,
         drone_altitude_m=(25.0, 45.0), satellite_m_per_px=0.3, satellite_margin_m=10.0,
         chunk_rays=32768),
+    # The demo's world: big enough to show both streams and the map, small enough that the
+    # whole `make demo` (render, replay in real time, evaluate) takes a couple of minutes.
+    'small': SynthConfig(
+        name='synth_small', extent_m=100.0, num_roads_x=2, num_roads_y=1, num_buildings=14,
+        building_height_m=(5.0, 20.0), num_trees=10, ground_num_frames=30,
+        drone_num_frames=30, ground_width_px=480, ground_height_px=360, drone_width_px=480,
+        drone_height_px=360, drone_altitude_m=(30.0, 60.0), satellite_m_per_px=0.3,
+        satellite_margin_m=15.0),
     'default': DEFAULT,
     'large': SynthConfig(
         name='synth_large', extent_m=400.0, num_roads_x=3, num_roads_y=3, num_buildings=40,
