@@ -1,0 +1,83 @@
+"""End to end on the tiny synthetic world: offline run, the ROS graph, and their agreement.
+
+Bounds come from measured runs (see the README's results) with a margin: on this world the
+offline run measured total coverage 100 %, aligned mean error 2.6 m and absolute horizontal
+median 1.7 m; the graph measured coverage 95 %, 1.4 m and 1.0 m.
+"""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO, child_env
+from cvdsfm_ros.core.poses_io import read_estimates
+
+MIN_COVERAGE = 0.85
+MAX_ALIGNED_MEAN_M = 4.0
+MAX_ABS_HORIZONTAL_MEDIAN_M = 3.0
+MAX_OFFLINE_ONLINE_MEDIAN_M = 3.0
+
+
+@pytest.fixture(scope='module')
+def world(tmp_path_factory):
+    """Render the tiny world, seed 0, with its bags."""
+    from cvdsfm_ros.core.synth.config import PRESETS
+    from cvdsfm_ros.core.synth.writer import generate
+    out = tmp_path_factory.mktemp('e2e') / 'world_tiny_0'
+    generate(out, PRESETS['tiny'], seed=0, preset='tiny', progress=False)
+    return out
+
+
+@pytest.fixture(scope='module')
+def offline(world, tmp_path_factory):
+    """Run the offline pipeline on the world with the fast preset; return its output folder."""
+    out = tmp_path_factory.mktemp('offline')
+    proc = subprocess.run([sys.executable, '-m', 'cvdsfm_ros.cli', 'run', str(world), '--out',
+                           str(out), '--features', 'sift+nn', '--no-progress'],
+                          cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def _check_report(report: dict) -> None:
+    assert report['coverage']['total'] >= MIN_COVERAGE, report['coverage']
+    assert report['aligned_error_m']['mean'] <= MAX_ALIGNED_MEAN_M, report['aligned_error_m']
+    assert report['absolute_horizontal_m']['median'] <= MAX_ABS_HORIZONTAL_MEDIAN_M
+
+
+@pytest.mark.slow
+def test_offline_run_meets_bounds(offline):
+    """The offline pipeline localizes the tiny world within the measured bounds."""
+    report = json.loads((offline / 'report.json').read_text())
+    _check_report(report)
+    assert report['run']['gps_input'] == "the dataset's own"
+    for name in ('poses.csv', 'poses.tum', 'top_view.png', 'report.md'):
+        assert (offline / name).is_file(), name
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+def test_graph_matches_offline(world, offline, tmp_path):
+    """The demo path (graph + real-time replay + recording) meets the bounds and agrees."""
+    out = tmp_path / 'demo'
+    out.mkdir()
+    (out / world.name).symlink_to(world, target_is_directory=True)
+    proc = subprocess.run([sys.executable, '-m', 'cvdsfm_ros.cli', 'demo', '--out', str(out),
+                           '--preset', 'tiny', '--seed', '0', '--settle', '40'],
+                          cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert 'reusing the synthetic world' in proc.stdout
+    _check_report(json.loads((out / 'report.json').read_text()))
+    online = {(e.vehicle, e.stamp_ns): e.position_m
+              for e in read_estimates(out / 'recording.mcap')}
+    if not online:
+        pytest.fail('no poses recorded')
+    offline_pos = {(e.vehicle, e.stamp_ns): e.position_m
+                   for e in read_estimates(offline / 'poses.csv')}
+    common = sorted(set(online) & set(offline_pos))
+    assert len(common) >= 0.8 * len(offline_pos)
+    diffs = [np.hypot(*(online[n][:2] - offline_pos[n][:2])) for n in common]
+    assert float(np.median(diffs)) <= MAX_OFFLINE_ONLINE_MEDIAN_M, diffs
