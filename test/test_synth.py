@@ -346,10 +346,11 @@ def test_cli_errors(world, tmp_path, capsys):
 
 def test_presets_are_selectable():
     """Every preset builds a scene; large and default keep the brief's building counts."""
+    minimum = {'tiny': 5, 'small': 8}  # the small worlds fit fewer buildings
     for name, cfg in PRESETS.items():
         scene = build_scene(replace(cfg, ground_num_frames=0, drone_num_frames=0), 0)
         n = len(scene.boxes_of(BUILDING))
-        assert n >= (5 if name == 'tiny' else 15), name
+        assert n >= minimum.get(name, 15), name
 
 
 def test_project_loader_reads_the_world(world):
