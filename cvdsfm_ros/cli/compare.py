@@ -1,0 +1,156 @@
+"""``cvdsfm compare``: this system and the COLMAP baselines on the same images, one table.
+
+Methods: ``cvdsfm`` (``cvdsfm run``), ``variant_a`` (``cvdsfm run --no-prior``: no
+cross-view prior, the paper's Variant A), ``colmap`` (COLMAP incremental SfM, SIFT, ratio 0.8,
+the paper's COLMAP row) and ``colmap_gps`` (COLMAP with the GPS as position priors). Every
+method gets the same images (time order, ``--max-images``) and the same GPS input. Writes
+OUT/<method>/ (poses.csv, poses.tum, model, report.md/json, top_view.png) and OUT/report.md,
+report.json, report.html; prints the Markdown table; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any, Dict, List
+
+from cvdsfm_ros.cli import CliError
+
+METHODS = ('cvdsfm', 'variant_a', 'colmap', 'colmap_gps')
+LABELS = {'cvdsfm': 'cvdsfm (ours)', 'variant_a': 'cvdsfm Variant A (no cross-view prior)',
+          'colmap': 'COLMAP (SIFT, ratio 0.8)', 'colmap_gps': 'COLMAP + GPS pose priors'}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``cvdsfm compare``."""
+    parser.add_argument('dataset', type=Path, help='synthetic world or real set folder')
+    parser.add_argument('--out', type=Path, required=True, help='output folder')
+    parser.add_argument('--features', default='disk+lightglue',
+                        help='feature preset of the cvdsfm rows')
+    parser.add_argument('--methods', nargs='+', choices=METHODS, default=list(METHODS),
+                        help='methods to run, in this order')
+    gps = parser.add_mutually_exclusive_group()
+    gps.add_argument('--no-gps', action='store_true', help='use no GPS at all')
+    gps.add_argument('--gps', type=Path, default=None, metavar='FILE',
+                     help='GPS input from a CSV (image, lat, lon, alt), separate from the truth')
+    gps.add_argument('--gps-from-truth', action='store_true',
+                     help='use the ground truth positions as GPS input (add --gps-noise!)')
+    parser.add_argument('--gps-noise', type=float, default=0.0, metavar='SIGMA_M',
+                        help='perturb the GPS input by this Gaussian sigma per axis, metres')
+    parser.add_argument('--gps-sigma', type=float, default=None, metavar='M',
+                        help='GPS standard deviation to assume where the dataset has none')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the GPS perturbation')
+    parser.add_argument('--max-images', type=int, default=0, help='use only the first N images')
+    parser.add_argument('--threads', type=int, default=2, help='COLMAP CPU threads')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bars')
+
+
+def _say(text: str) -> None:
+    print(f'cvdsfm compare: {text}', file=sys.stderr, flush=True)
+
+
+def _run_cvdsfm(method: str, args: argparse.Namespace, ds, out: Path):
+    """Run ``cvdsfm run`` into ``out``; return (estimates, reprojection px, runtime s)."""
+    from cvdsfm_ros.cli import run as run_cli
+    from cvdsfm_ros.core.poses_io import read_poses_csv
+    ns = argparse.Namespace(
+        dataset=args.dataset, out=out, features=args.features, no_prior=method == 'variant_a',
+        no_gps=args.no_gps, gps=args.gps, gps_from_truth=args.gps_from_truth,
+        gps_noise=args.gps_noise, gps_sigma=args.gps_sigma, seed=args.seed,
+        max_images=args.max_images, no_progress=args.no_progress)
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries the comparison table only
+        run_cli.run(ns)
+    result = json.loads((out / 'report.json').read_text())
+    estimates = read_poses_csv(out / 'poses.csv')
+    georef = (not args.no_gps and any(f.gps_enu_m is not None for f in ds.frames)) or (
+        method == 'cvdsfm' and ds.ortho_path is not None)
+    return estimates, result.get('reprojection_px'), result['run']['runtime_s'], georef, []
+
+
+def _run_colmap(method: str, args: argparse.Namespace, ds, frames, out: Path):
+    """Run a COLMAP baseline into ``out``; write its poses; return like :func:`_run_cvdsfm`."""
+    from cvdsfm_ros.core.baselines import ColmapConfig, run_colmap
+    from cvdsfm_ros.core.poses_io import write_poses_csv, write_poses_tum
+    cfg = ColmapConfig(num_threads=max(1, args.threads), seed=args.seed)
+    if args.gps_sigma:
+        cfg = dataclasses.replace(cfg, prior_sigma_h_m=args.gps_sigma,
+                                  prior_sigma_v_m=2.0 * args.gps_sigma)
+    elif args.gps_noise:
+        cfg = dataclasses.replace(cfg, prior_sigma_h_m=max(args.gps_noise, 0.5),
+                                  prior_sigma_v_m=max(args.gps_noise, 0.5))
+    res = run_colmap(ds, frames, out, use_gps_priors=method == 'colmap_gps', config=cfg,
+                     progress=_say)
+    write_poses_csv(res.estimates, out / 'poses.csv')
+    write_poses_tum(res.estimates, out / 'poses.tum')
+    notes = list(res.notes)
+    if res.priors_written:
+        notes.append(f'{res.priors_written} GPS position priors')
+    return res.estimates, res.reprojection_px, res.runtime_s, res.georeferenced, notes
+
+
+def _evaluate_row(method: str, ds, estimates, reproj, runtime, georef, notes, out: Path):
+    """Evaluate one method on the images used; COLMAP rows also get their report files."""
+    from cvdsfm_ros.core.evalplot import plot_top_view
+    from cvdsfm_ros.core.evaluation import evaluate
+    from cvdsfm_ros.core.report import MethodRow
+    report = evaluate(estimates, ds, reprojection_px=reproj)
+    d = report.to_dict()
+    plot = out / 'top_view.png'
+    if method in ('cvdsfm', 'variant_a'):  # ``cvdsfm run`` wrote its own report and plot
+        return MethodRow(method, LABELS[method], d, georef, runtime,
+                         plot if plot.is_file() else None, notes)
+    (out / 'report.json').write_text(json.dumps({**json.loads(report.to_json()), 'run': {
+        'method': method, 'runtime_s': runtime, 'georeferenced': georef}}, indent=2))
+    (out / 'report.md').write_text(report.to_markdown())
+    try:
+        plot_top_view(report, ds, plot, title=f'{ds.name}: {LABELS[method]}')
+    except Exception as e:  # noqa: BLE001 - a failed plot must not lose the numbers
+        _say(f'warning: plot of {method} failed: {e}')
+    return MethodRow(method, LABELS[method], d, georef, runtime,
+                     plot if plot.is_file() else None, notes)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run every requested method on the same images and write the comparison."""
+    from cvdsfm_ros.cli.run import _gps_source
+    from cvdsfm_ros.core.baselines import BaselineError
+    from cvdsfm_ros.core.dataset_io import DatasetError, load_dataset
+    from cvdsfm_ros.core.report import render_markdown, write_report
+    gps, gps_text = _gps_source(args)
+    try:
+        ds = load_dataset(args.dataset, gps=gps, gps_noise_m=args.gps_noise, seed=args.seed)
+    except (DatasetError, OSError) as e:
+        raise CliError(str(e)) from None
+    if args.gps_noise:
+        gps_text += f' + {args.gps_noise:g} m noise (seed {args.seed})'
+    frames = sorted(ds.frames, key=lambda f: f.stamp_ns)
+    if args.max_images:
+        frames = frames[:args.max_images]
+    ds = dataclasses.replace(ds, frames=frames)  # coverage counts the images used only
+    methods = list(dict.fromkeys(args.methods))
+    rows: List[Any] = []
+    for i, method in enumerate(methods, 1):
+        out = args.out / method
+        out.mkdir(parents=True, exist_ok=True)
+        _say(f'[{i}/{len(methods)}] {method} on {len(frames)} images of {ds.name}')
+        try:
+            if method in ('cvdsfm', 'variant_a'):
+                got = _run_cvdsfm(method, args, ds, out)
+            else:
+                got = _run_colmap(method, args, ds, frames, out)
+        except (BaselineError, RuntimeError, ValueError) as e:
+            raise CliError(f'{method} failed: {e}') from None
+        rows.append(_evaluate_row(method, ds, *got, out))
+    meta: Dict[str, Any] = {
+        'title': f'Comparison on {ds.name}', 'dataset': ds.name, 'images': len(frames),
+        'features': args.features if {'cvdsfm', 'variant_a'} & set(methods) else None,
+        'gps_input': gps_text, 'methods_run': methods}
+    paths = write_report(rows, meta, args.out)
+    print(render_markdown(rows, meta), end='')
+    print(f'outputs in {args.out}: ' + ', '.join(p.name for p in paths.values()) +
+          ', ' + ', '.join(f'{m}/' for m in methods))
+    return 0
