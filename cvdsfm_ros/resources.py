@@ -26,6 +26,14 @@ def share_dir() -> Path:
     raise FileNotFoundError(f'cannot find the share directory of {PACKAGE}')
 
 
+def msg_dir() -> Path:
+    """Return the folder of the package's .msg definitions (source tree or share/)."""
+    for candidate in (share_dir() / 'msg', Path(sys.prefix) / 'share' / PACKAGE / 'msg'):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError(f'cannot find the msg/ folder of {PACKAGE}')
+
+
 def config_file(name: str) -> Path:
     """Return the path of a file in the package's config/ directory."""
     path = share_dir() / 'config' / name

@@ -71,13 +71,16 @@ def test_interfaces_and_nodes_import_from_install_tree(install_tree, tmp_path):
         'LD_LIBRARY_PATH', '')
     env['AMENT_PREFIX_PATH'] = str(install_tree) + os.pathsep + env.get('AMENT_PREFIX_PATH', '')
     code = ('import cvdsfm_ros.msg as m, cvdsfm_ros.srv as s, cvdsfm_ros.nodes.mapper as n;'
-            'from cvdsfm_ros.resources import share_dir;'
-            'print(m.CrossViewPrior.__module__, s.GetTile, n.__file__, share_dir())')
+            'from cvdsfm_ros.resources import share_dir, msg_dir, config_file;'
+            'from cvdsfm_ros.core.poses_io import pose_typestore; pose_typestore();'
+            'print(m.CrossViewPrior.__module__, s.GetTile, n.__file__, share_dir(), msg_dir(),'
+            ' config_file("fastdds.xml"))')
     proc = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert str(site) in proc.stdout and str(REPO / 'cvdsfm_ros') not in proc.stdout
-    assert str(install_tree / 'share' / 'cvdsfm_ros') in proc.stdout
+    share = str(install_tree / 'share' / 'cvdsfm_ros')
+    assert f'{share} {share}/msg {share}/config/fastdds.xml' in proc.stdout, proc.stdout
     help_run = subprocess.run([sys.executable, str(install_tree / 'lib' / 'cvdsfm_ros' /
                                                    'cvdsfm'), '--help'],
                               cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)

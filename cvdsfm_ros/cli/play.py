@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 from typing import List, Optional
 
@@ -15,9 +14,11 @@ HELP = 'replay a rosbag2 (sqlite3 or MCAP) into live topics'
 
 def find_fastdds_profile() -> Optional[Path]:
     """Return the package's Fast DDS profile (source tree or install), if there is one."""
-    candidates = [Path(__file__).resolve().parents[2] / 'config' / 'fastdds.xml',
-                  Path(sys.prefix) / 'share' / 'cvdsfm_ros' / 'config' / 'fastdds.xml']
-    return next((p for p in candidates if p.is_file()), None)
+    from cvdsfm_ros.resources import config_file
+    try:
+        return config_file('fastdds.xml')
+    except FileNotFoundError:
+        return None
 
 
 def use_fastdds_profile() -> None:

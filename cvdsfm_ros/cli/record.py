@@ -45,9 +45,11 @@ def _msg_dirs(extra: Sequence[str]) -> List[Tuple[str, Path]]:
 
     An extra folder is ``<pkg>/msg``: its parent's name is the package name.
     """
-    dirs = [Path(__file__).resolve().parents[2] / 'msg',
-            Path(sys.prefix) / 'share' / 'cvdsfm_ros' / 'msg']
-    found = [('cvdsfm_ros', d) for d in dirs if d.is_dir()][:1]
+    from cvdsfm_ros.resources import msg_dir
+    try:
+        found = [('cvdsfm_ros', msg_dir())]
+    except FileNotFoundError:
+        found = []
     return found + [(Path(d).resolve().parent.name, Path(d)) for d in extra]
 
 

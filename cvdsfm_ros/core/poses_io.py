@@ -253,13 +253,13 @@ def pose_typestore(msg_dir: Optional[Path] = None):
     """Jazzy typestore with cvdsfm_ros/msg/CameraPose registered from msg/CameraPose.msg."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
-    candidates = [msg_dir] if msg_dir else [Path(__file__).resolve().parents[2] / 'msg']
     if msg_dir is None:
-        try:  # installed ROS package: share/cvdsfm_ros/msg
-            from ament_index_python.packages import get_package_share_directory
-            candidates.append(Path(get_package_share_directory('cvdsfm_ros')) / 'msg')
-        except Exception:  # no ament index or package not installed
-            pass
+        from cvdsfm_ros.resources import msg_dir as package_msg_dir
+        try:
+            msg_dir = package_msg_dir()
+        except FileNotFoundError as e:
+            raise PosesError(str(e)) from None
+    candidates = [msg_dir]
     found = [d / 'CameraPose.msg' for d in candidates if (d / 'CameraPose.msg').is_file()]
     if not found:
         raise PosesError(f'CameraPose.msg not found in {", ".join(map(str, candidates))}')
