@@ -15,7 +15,8 @@ uint8 kind
 # MODE_PRIOR_ONLY: placed from its priors alone (larger covariance).
 uint8 mode
 # Pose of the camera optical frame in the map frame; covariance in ROS order
-# (x, y, z, rot x, rot y, rot z) about the map axes, from the optimizer's marginals.
+# (x, y, z, rot x, rot y, rot z) about the map axes, from the optimizer's marginals; -1 on the
+# diagonal where the optimizer could not give one (unknown, as in sensor_msgs).
 geometry_msgs/PoseWithCovariance pose
 # Number of landmarks observed by the camera (0 for MODE_PRIOR_ONLY).
 uint32 num_observations

@@ -276,7 +276,8 @@ def _from_pose_msg(pose_cov, name: str, kind: str, vehicle: str, stamp_ns: int,
                    mode: str) -> PoseEstimate:
     p, o = pose_cov.pose.position, pose_cov.pose.orientation
     cov6 = np.asarray(pose_cov.covariance, float).reshape(6, 6)
-    known = np.any(cov6 != 0.0)  # ROS: all zeros = unknown
+    # unknown: all zeros (common ROS use) or a negative diagonal (sensor_msgs convention)
+    known = bool(np.any(cov6 != 0.0) and np.all(np.diag(cov6) >= 0.0))
     try:
         R = quat_to_rot(o.w, o.x, o.y, o.z)  # noqa: N806
     except ValueError:

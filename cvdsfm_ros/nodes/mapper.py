@@ -24,7 +24,7 @@ from cvdsfm_ros.nodes.common import (LATCHED_QOS, POSE_QOS, RELIABLE_QOS, SENSOR
                                      vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
-                                        static_datum_transform)
+                                        ros_covariance, static_datum_transform)
 
 
 class MapperNode(Node):
@@ -200,7 +200,10 @@ class MapperNode(Node):
             except Exception as e:  # noqa: BLE001 - the node never dies on data
                 self.get_logger().error(f'mapper step failed: {e}')
                 return
-        self._publish_poses(poses, changed)
+        try:
+            self._publish_poses(poses, changed)
+        except Exception as e:  # noqa: BLE001 - the node never dies on data
+            self.get_logger().error(f'publishing poses failed: {e}')
         now = time.monotonic()
         if now - self.last_points_s >= self.cfg.points_period_s:
             self.last_points_s = now
@@ -234,7 +237,7 @@ class MapperNode(Node):
             msg.mode = CameraPose.MODE_PRIOR_ONLY if p.mode == 'prior_only' else \
                 CameraPose.MODE_REGISTERED
             msg.pose.pose = pose
-            msg.pose.covariance = [float(c) for c in np.asarray(p.cov6, float).reshape(36)]
+            msg.pose.covariance = ros_covariance(p.cov6)
             msg.num_observations = int(p.num_observations)
             self.camera_pose_pub.publish(msg)
             if vehicle in self.pose_pubs:
@@ -246,10 +249,11 @@ class MapperNode(Node):
             out = PoseWithCovarianceStamped()
             out.header.stamp, out.header.frame_id = stamp, self.datum.map_frame
             out.pose.pose = matrix_to_pose(p.T_map_cam)
-            out.pose.covariance = [float(c) for c in np.asarray(p.cov6, float).reshape(36)]
+            out.pose.covariance = ros_covariance(p.cov6)
             self.pose_pubs[vehicle].publish(out)
-            self.fix_pubs[vehicle].publish(camera_fix(self.frame, p.T_map_cam, p.cov6, stamp,
-                                                      f'{vehicle}_camera_optical'))
+            self.fix_pubs[vehicle].publish(camera_fix(self.frame, p.T_map_cam,
+                                                      np.reshape(ros_covariance(p.cov6), (6, 6)),
+                                                      stamp, f'{vehicle}_camera_optical'))
             tf = TransformStamped()
             tf.header.stamp, tf.header.frame_id = stamp, self.datum.map_frame
             tf.child_frame_id = self.cfg.odom_frame or f'{vehicle}_camera_optical'

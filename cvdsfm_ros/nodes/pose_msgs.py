@@ -22,6 +22,17 @@ def matrix_to_pose(T: np.ndarray) -> Any:  # noqa: N803
     return p
 
 
+def ros_covariance(cov6: Any) -> list:
+    """Return a 6x6 covariance as ROS's row-major list; unknown: -1 on the diagonal.
+
+    A pose whose marginal the optimizer could not give is still published, flagged as in
+    sensor_msgs (a negative variance means "unknown"), never as a zero (= certain) matrix.
+    """
+    if cov6 is None or np.size(cov6) != 36 or not np.all(np.isfinite(cov6)):
+        return [float(v) for v in -np.eye(6).reshape(36)]
+    return [float(v) for v in np.asarray(cov6, float).reshape(36)]
+
+
 def camera_fix(frame: LocalFrame, T_map_cam: np.ndarray, cov6: np.ndarray,  # noqa: N803
                stamp: Any, frame_id: str) -> Any:
     """Return the sensor_msgs/NavSatFix of the camera centre with its ENU position covariance."""
