@@ -18,6 +18,26 @@ import yaml
 C = TypeVar('C')
 
 
+def cfg_field(default: Any, help: str, lo: Any = None, hi: Any = None,  # noqa: A002
+              choices: Any = None, **meta: Any) -> Any:
+    """Return a dataclass field carrying the project's metadata keys.
+
+    ``lo``/``hi`` (or ``min=``/``max=``) bound the value (per element for tuples), ``choices``
+    lists the allowed values, ``read_only=True`` makes the ROS parameter read-only. A list
+    default becomes a tuple so that the frozen dataclass stays hashable.
+    """
+    info = {'help': help, **meta}
+    if lo is not None:
+        info['min'] = lo
+    if hi is not None:
+        info['max'] = hi
+    if choices is not None:
+        info['choices'] = tuple(choices)
+    if isinstance(default, list):
+        default = tuple(default)
+    return dataclasses.field(default=default, metadata=info)
+
+
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type or out of range."""
 

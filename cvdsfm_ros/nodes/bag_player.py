@@ -12,7 +12,7 @@ import importlib
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, TypeVar
 
 import rclpy
@@ -22,7 +22,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from cvdsfm_ros.core.bag import (BagError, BagReader, PlaybackStats, PlayConfig, Schedule,
                                  format_progress, make_topic_filter, parse_remaps, play)
-from cvdsfm_ros.core.config import ConfigError
+from cvdsfm_ros.core.config import cfg_field, ConfigError
 from cvdsfm_ros.nodes.common import declare_config
 from cvdsfm_ros.nodes.configs import BagPlayerNodeConfig
 
@@ -33,9 +33,7 @@ CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
 
 
-def _f(default: Any, help: str, **meta: Any) -> Any:  # noqa: A002 - mirrors argparse
-    """Declare a config field with its help text and constraints."""
-    return field(default=default, metadata={'help': help, **meta})
+_f = cfg_field  # field with help text, range and choices metadata
 
 
 @dataclass(frozen=True)

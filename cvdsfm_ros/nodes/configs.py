@@ -8,15 +8,13 @@ under a prefix (e.g. ``features.max_keypoints``). ``NODE_PARAMETERS`` lists, per
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Tuple
 
+from cvdsfm_ros.core.config import cfg_field
 
-def _f(default, help: str, **meta):  # noqa: A002 - 'help' mirrors argparse
-    """Declare a config field with its help text and constraints."""
-    if isinstance(default, (list, tuple)):
-        return field(default=tuple(default), metadata={'help': help, **meta})
-    return field(default=default, metadata={'help': help, **meta})
+
+_f = cfg_field  # field with help text, range and choices metadata
 
 
 @dataclass(frozen=True)

@@ -7,20 +7,13 @@ command line's ``--set key=value`` work on every field. Units are in the field n
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Tuple
 
+from cvdsfm_ros.core.config import cfg_field
 
-def _f(default, help_: str, lo=None, hi=None, choices=None):
-    """Return a dataclass field with the project's metadata keys."""
-    meta = {'help': help_}
-    if lo is not None:
-        meta['min'] = lo
-    if hi is not None:
-        meta['max'] = hi
-    if choices is not None:
-        meta['choices'] = choices
-    return field(default=default, metadata=meta)
+
+_f = cfg_field  # field with help text, range and choices metadata
 
 
 @dataclass(frozen=True)
