@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import csv
 import logging
-import math
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Iterable, List, Optional, Sequence
 
 import numpy as np
+
+from cvdsfm_ros.core.rotations import matrix_from_quat, quat_from_matrix
 
 logger = logging.getLogger(__name__)
 
@@ -53,37 +54,11 @@ class PoseEstimate:
 # Rotations (Hamilton quaternions, w first)
 
 def quat_to_rot(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
-    """Rotation matrix of a (not necessarily unit) Hamilton quaternion."""
-    q = np.array([qw, qx, qy, qz], float)
-    norm = np.linalg.norm(q)
-    if not np.isfinite(norm) or norm < 1e-12:
-        raise ValueError(f'quaternion {q.tolist()} has no direction')
-    w, x, y, z = q / norm
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    """Return the rotation matrix of a (not necessarily unit) Hamilton quaternion."""
+    return matrix_from_quat((qw, qx, qy, qz))
 
 
-def rot_to_quat(R: np.ndarray) -> np.ndarray:  # noqa: N803
-    """Return the unit quaternion (w, x, y, z), w >= 0, of a rotation matrix."""
-    R = np.asarray(R, float)  # noqa: N806
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
-        q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+rot_to_quat = quat_from_matrix  # (w, x, y, z), w >= 0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -28,7 +28,11 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:  # noqa: N803
 
 def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     """Return the 3x3 rotation matrix of a quaternion (w, x, y, z); normalizes it first."""
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+    q = np.asarray(q, float)
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise ValueError(f'quaternion {q.tolist()} has no direction')
+    w, x, y, z = q / norm
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from cvdsfm_ros.core.config import from_dict, to_dict
 from cvdsfm_ros.core.geodesy import LocalFrame
+from cvdsfm_ros.core.rotations import quat_from_matrix
 from cvdsfm_ros.core.synth import gnss
 from cvdsfm_ros.core.synth.bagwriter import BagWriter, camera_frame_id
 from cvdsfm_ros.core.synth.cameras import CameraSample, all_samples
@@ -59,25 +60,7 @@ class GenerateResult:
     bags: List[Path] = field(default_factory=list)
 
 
-def quat_wxyz(R: np.ndarray) -> np.ndarray:  # noqa: N803
-    """Hamilton unit quaternion (w, x, y, z), w >= 0, of a rotation matrix."""
-    m = np.asarray(R, float)
-    tr = np.trace(m)
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k]) * 2
-        q = [0.0] * 4
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+quat_wxyz = quat_from_matrix  # Hamilton (w, x, y, z), w >= 0
 
 
 def noise_model(config: SynthConfig, kind: str) -> gnss.NoiseModel:
