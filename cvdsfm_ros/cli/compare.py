@@ -116,20 +116,10 @@ def _evaluate_row(method: str, ds, estimates, reproj, runtime, georef, notes, ou
 
 def run(args: argparse.Namespace) -> int:
     """Run every requested method on the same images and write the comparison."""
-    from cvdsfm_ros.cli.run import _gps_source
+    from cvdsfm_ros.cli.run import load_input
     from cvdsfm_ros.core.baselines import BaselineError
-    from cvdsfm_ros.core.dataset_io import DatasetError, load_dataset
     from cvdsfm_ros.core.report import render_markdown, write_report
-    gps, gps_text = _gps_source(args)
-    try:
-        ds = load_dataset(args.dataset, gps=gps, gps_noise_m=args.gps_noise, seed=args.seed)
-    except (DatasetError, OSError) as e:
-        raise CliError(str(e)) from None
-    if args.gps_noise:
-        gps_text += f' + {args.gps_noise:g} m noise (seed {args.seed})'
-    frames = sorted(ds.frames, key=lambda f: f.stamp_ns)
-    if args.max_images:
-        frames = frames[:args.max_images]
+    ds, frames, gps_text = load_input(args)
     ds = dataclasses.replace(ds, frames=frames)  # coverage counts the images used only
     methods = list(dict.fromkeys(args.methods))
     rows: List[Any] = []

@@ -53,12 +53,12 @@ def _gps_source(args: argparse.Namespace):
     return 'dataset', 'the dataset\'s own'
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the pipeline over the dataset in time order."""
-    from tqdm import tqdm
+def load_input(args: argparse.Namespace):
+    """Load the dataset with the GPS input the options ask for.
 
+    Return (dataset, frames in time order, cut to --max-images, a sentence naming the GPS).
+    """
     from cvdsfm_ros.core.dataset_io import DatasetError, load_dataset
-    from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
     gps, gps_text = _gps_source(args)
     try:
         ds = load_dataset(args.dataset, gps=gps, gps_noise_m=args.gps_noise, seed=args.seed)
@@ -69,6 +69,15 @@ def run(args: argparse.Namespace) -> int:
     frames = sorted(ds.frames, key=lambda f: f.stamp_ns)
     if args.max_images:
         frames = frames[:args.max_images]
+    return ds, frames, gps_text
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the pipeline over the dataset in time order."""
+    from tqdm import tqdm
+
+    from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
+    ds, frames, gps_text = load_input(args)
     cfg = PipelineConfig(features=args.features, use_crossview_prior=not args.no_prior,
                          use_gps=not args.no_gps)
     raster = str(ds.ortho_path) if ds.ortho_path else None
