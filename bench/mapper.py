@@ -3,10 +3,11 @@
 Synthetic correspondences (no rendering), from test/test_mapping.make_problem: ground cameras
 at 2 m along a loop, drones at 40-80 m, 0.5 px noise, priors with 1 m / 2 deg noise.
 
-    python bench/mapper.py                     # sizes 50 200 500 (500: well over 30 min
-                                               # on 2 shared cores; each step re-solves the
-                                               # whole geo-anchored map)
-    python bench/mapper.py --sizes 50 100 200  # what was measured here (~12 min)
+    python bench/mapper.py                     # sizes 50 200 500 (500: over 10 min)
+    python bench/mapper.py --sizes 50 100 200  # what was measured here (~5 min, 2 shared cores)
+    python bench/mapper.py --sizes 50 --set far_relinearize_factor=0  # plain iSAM2 relin.
+
+``--set`` overrides MapperConfig fields (the timing world and the accuracy table use them).
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / 'test')]
 
+from cvdsfm_ros.core import config as cfgmod  # noqa: E402
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga  # noqa: E402
 from cvdsfm_ros.core.mapping import Mapper, MapperConfig  # noqa: E402
 from cvdsfm_ros.core.mapping import priors as pr  # noqa: E402
@@ -54,7 +57,7 @@ def _print_row(r: dict) -> None:
           f"{r['mean_err_m']:.3f} |", flush=True)
 
 
-def timing(sizes, n_points: int, seed: int) -> list:
+def timing(sizes, n_points: int, seed: int, overrides: Optional[dict] = None) -> list:
     """Feed one growing problem, time step() per image around each size, batch LM there."""
     n_total = max(sizes)
     n_aerial = max(n_total // 5, 1)
@@ -62,7 +65,7 @@ def timing(sizes, n_points: int, seed: int) -> list:
     radius = max(30.0, 2.5 * n_ground / (2 * np.pi) * 0.8)
     prob = make_problem(n_ground=n_ground, n_aerial=n_aerial, n_points=n_points, seed=seed,
                         radius_m=radius, max_pairs_per_image=8)
-    m = Mapper(MapperConfig())
+    m = Mapper(cfgmod.from_dict(MapperConfig, overrides or {}))
     by_new = {}
     for a, b, idx, mask in prob.matches:
         by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
@@ -92,12 +95,15 @@ def timing(sizes, n_points: int, seed: int) -> list:
     return rows
 
 
-def accuracy(seed: int) -> list:
+def accuracy(seed: int, overrides: Optional[dict] = None) -> list:
     """Full system and Variant A on the 40-image test world."""
     prob = make_problem(n_ground=30, n_aerial=10, n_points=2500, seed=seed)
     out = []
-    for name, cfg in (('full (priors as factors)', MapperConfig()),
-                      ('Variant A (no prior factors)', MapperConfig(use_prior_factors=False))):
+    ov = dict(overrides or {})
+    full = cfgmod.from_dict(MapperConfig, ov)
+    ov['use_prior_factors'] = False
+    for name, cfg in (('full (priors as factors)', full),
+                      ('Variant A (no prior factors)', cfgmod.from_dict(MapperConfig, ov))):
         m = Mapper(cfg)
         t0 = time.perf_counter()
         feed(m, prob)
@@ -116,6 +122,19 @@ def accuracy(seed: int) -> list:
     return out
 
 
+def _overrides(items) -> dict:
+    """Parse FIELD=VALUE strings into typed MapperConfig values."""
+    defaults = MapperConfig()
+    out = {}
+    for item in items:
+        key, _, text = item.partition('=')
+        if not hasattr(defaults, key):
+            raise SystemExit(f'--set: MapperConfig has no field {key!r}')
+        kind = type(getattr(defaults, key))
+        out[key] = text.lower() in ('1', 'true', 'yes') if kind is bool else kind(text)
+    return out
+
+
 def main(argv=None) -> int:
     """Run the benchmark and print the tables."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -123,12 +142,15 @@ def main(argv=None) -> int:
     ap.add_argument('--points', type=int, default=0,
                     help='3D points of the timing world (default: 25 per image)')
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
+                    help='override a MapperConfig field (repeatable)')
     args = ap.parse_args(argv)
+    overrides = _overrides(args.set)
     print('## Accuracy (40 images: 30 ground + 10 aerial, priors 1 m / 2 deg)')
     print('| system | registered | mean err m | max err m | err after Sim(3) to GT m '
           '| reproj px | time s |')
     print('|---|---|---|---|---|---|---|', flush=True)
-    for r in accuracy(args.seed):
+    for r in accuracy(args.seed, overrides):
         print(f"| {r['name']} | {r['registered']} | {r['mean']:.3f} | {r['max']:.3f} | "
               f"{r['sim3_mean']:.3f} | {r['reproj']:.3f} | {r['time_s']:.1f} |", flush=True)
     n_points = args.points or 25 * max(args.sizes)
@@ -136,7 +158,7 @@ def main(argv=None) -> int:
     print('| registered | step() mean ms (last 10) | max ms | batch LM s (iters) | factors '
           '| landmarks | mean err m |')
     print('|---|---|---|---|---|---|---|', flush=True)
-    timing(args.sizes, n_points, args.seed)
+    timing(args.sizes, n_points, args.seed, overrides)
     return 0
 
 

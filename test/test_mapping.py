@@ -365,3 +365,44 @@ def test_bad_input_is_refused_without_raising():
     assert m.add_matches(1, 2, np.array([[0, 0], [99, 1]]))  # image 2 may come later
     r = m.step()
     assert r.registered == [] and m.status()['state'] == 'waiting_for_init'
+
+
+def _gap_to_optimum(m: Mapper) -> float:
+    """Largest camera position change when batch LM optimizes the mapper's own graph."""
+    g = m.graph
+    opt = ga.batch_lm(g.full_graph(), g.estimate, 30)
+    return max(np.linalg.norm(ga.matrix(opt.atPose3(k))[:3, 3] - g.pose(k)[:3, 3])
+               for k in g.estimate.keys() if ga.is_pose_key(k))
+
+
+def test_local_relinearization_stays_at_the_optimum():
+    """Far variables held at their linearization point: near the optimum, as accurate."""
+    prob = make_problem(n_ground=16, n_aerial=4, n_points=1500, seed=6)
+    plain = Mapper(MapperConfig(far_relinearize_factor=0.0))
+    feed(plain, prob)
+    local = Mapper(MapperConfig())
+    by_new: Dict[int, list] = {}
+    for a, b, idx, mask in prob.matches:
+        by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
+    for im in prob.images:  # online, no idle step
+        local.add_image(im)
+        local.add_prior(prob.priors[im.image_id])
+        for a, b, idx, mask in by_new.get(im.image_id, []):
+            local.add_matches(a, b, idx, mask)
+        local.step()
+    assert plain.graph.num_held == 0 and local.graph.num_held > 0 and local.graph.held
+    gap_plain, gap_online = _gap_to_optimum(plain), _gap_to_optimum(local)
+    local.step()  # idle: relinearizes what was held
+    assert not local.graph.held
+    gap_settled = _gap_to_optimum(local)
+    assert gap_online < max(3 * gap_plain, 0.05)  # held variables cost little accuracy
+    assert gap_settled < max(2 * gap_plain, 0.02)
+    a, b = plain.poses(), local.poses()
+    assert len(b) >= 0.9 * len(prob.images) and len(b) >= len(a) - 1
+    ea = np.mean(list(position_errors(plain, prob).values()))
+    eb = np.mean(list(position_errors(local, prob).values()))
+    assert eb < ea + 0.03, (ea, eb)
+    assert local.status()['mean_reprojection_px'] < 1.0
+    for i in set(a) & set(b):
+        ratio = np.trace(b[i].cov6[:3, :3]) / np.trace(a[i].cov6[:3, :3])
+        assert 0.67 < ratio < 1.5

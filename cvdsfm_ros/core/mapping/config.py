@@ -76,11 +76,27 @@ class MapperConfig:
     relinearize_threshold: float = _f(0.01, 'iSAM2 relinearizeThreshold', 0.0)
     landmark_relinearize_threshold_m: float = _f(0.1, 'iSAM2 relinearize threshold of '
                                                       'landmarks (0 = same as poses)', 0.0)
+    relinearize_translation_m: float = _f(0.05, 'iSAM2 relinearize threshold of pose '
+                                                'translations (0 = same as rotations)', 0.0)
     relinearize_skip: int = _f(1, 'iSAM2 relinearizeSkip', 1)
+    landmarks_before_poses: bool = _f(True, 'iSAM2 ordering: landmarks eliminated before poses '
+                                            '(Schur order; smaller root, cheaper marginals '
+                                            'once loops close)')
     extra_updates: int = _f(0, 'extra iSAM2 update() calls per step', 0)
     post_updates: int = _f(1, 'extra iSAM2 update() calls after each factor addition', 0)
+    far_relinearize_factor: float = _f(5.0, 'local relinearization: poses outside the new '
+                                            'factors are relinearized only once their rotation '
+                                            'delta passes this many thresholds (0 = off, '
+                                            'plain iSAM2)', 0.0)
+    far_relinearize_translation_m: float = _f(1.0, 'local relinearization: translation delta '
+                                                   'that releases a held pose or landmark',
+                                              0.0)
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')
+    covariance_refresh_per_step: int = _f(2, 'cached marginals recomputed per step besides '
+                                             'new poses: stale ones (touched by new factors) '
+                                             'first, then the oldest; idle steps refresh all',
+                                          0)
     max_rebuilds_per_step: int = _f(3, 'iSAM2 rebuilds after exceptions per update', 1)
     seed: int = _f(0, 'RANSAC seed (deterministic runs)')

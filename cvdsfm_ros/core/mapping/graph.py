@@ -5,6 +5,15 @@ rebuilt after a GTSAM exception, saved to JSON and refined in batch. An update t
 (IndeterminantLinearSystemException, cheirality) drops the new factors touching the variable
 the exception names (or all new factors when it names none), rebuilds iSAM2 from the remaining
 specs at the last estimate and carries on.
+
+Local relinearization: each new prior moves the whole geo-anchored map a little (mostly a smooth
+similarity, which barely changes the linearization), so with plain thresholds nearly every
+variable passes them after every addition and each update re-eliminates most of the tree. With
+``far_factor`` > 0 only the variables of the factors being added or removed are relinearized at
+the iSAM2 thresholds; every other one is held (``noRelinKeys``) until its linear delta passes
+the far thresholds (``far_factor`` times the rotation threshold, ``far_translation_m``). Since
+the drift per image falls as the map grows, those wider relinearizations get rare; an idle
+step (:meth:`Graph.settle`) relinearizes whatever is held.
 """
 
 from __future__ import annotations
@@ -79,16 +88,50 @@ class FactorBuilder:
         raise ValueError(f'unknown factor kind {s.kind!r}')
 
 
+def _isam2(threshold: float, skip: int, landmark_threshold: Optional[float],
+           translation_threshold: Optional[float]) -> gtsam.ISAM2:
+    """Fresh iSAM2; pose thresholds [rotation x3, translation x3], then landmarks."""
+    if translation_threshold is None:
+        return ga.isam2(threshold, skip, landmark_threshold)
+    th = gtsam.ISAM2ThresholdMap()
+    th.insert(('x', np.r_[[threshold] * 3, [translation_threshold] * 3]))
+    th.insert(('l', np.full(3, threshold if landmark_threshold is None else landmark_threshold)))
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(th)
+    params.relinearizeSkip = skip
+    return gtsam.ISAM2(params)
+
+
 class Graph:
     """iSAM2 over a set of factor specs, with fault recovery."""
 
     def __init__(self, builder: FactorBuilder, relinearize_threshold: float,
                  relinearize_skip: int, max_rebuilds: int = 3, post_updates: int = 1,
-                 landmark_threshold: Optional[float] = None) -> None:
-        """Create an empty graph; ``post_updates`` extra iSAM2 steps follow each addition."""
+                 landmark_threshold: Optional[float] = None, far_factor: float = 0.0,
+                 far_translation_m: float = 1.0,
+                 translation_threshold: Optional[float] = None) -> None:
+        """Create an empty graph; ``post_updates`` extra iSAM2 steps follow each addition.
+
+        ``far_factor`` > 0 turns on local relinearization (see the module docstring): a held
+        pose is released when its rotation delta passes ``far_factor`` thresholds or its
+        translation delta ``far_translation_m``, a held landmark at ``far_translation_m``
+        (a shift shared by a camera and its points leaves the linearization exact).
+        ``translation_threshold`` (default: ``relinearize_threshold``) is the iSAM2 threshold of
+        pose translations, for the same reason looser than that of rotations.
+        """
         self.builder = builder
-        self._relin = (relinearize_threshold, relinearize_skip, landmark_threshold)
-        self.isam = ga.isam2(*self._relin)
+        self._relin = (relinearize_threshold, relinearize_skip, landmark_threshold,
+                       translation_threshold)
+        self._far = None
+        if far_factor > 0:
+            rot = far_factor * relinearize_threshold
+            self._far = (np.r_[[rot] * 3, [far_translation_m] * 3], np.full(3, far_translation_m))
+        self.num_proj: Dict[int, int] = {}  # pose key -> number of projection specs
+        self.touched: Set[int] = set()  # keys of factors added / removed (cleared by the user)
+        self.num_far_relinearized = 0
+        self.held = False  # some variable was held at a stale linearization point
+        self.num_held = 0  # keys held, summed over updates
+        self.isam = _isam2(*self._relin)
         self.specs: Dict[int, FactorSpec] = {}
         self.slot_of: Dict[int, int] = {}  # spec id -> iSAM2 factor index
         self.keys_of: Dict[int, Set[int]] = {}  # key -> spec ids
@@ -121,6 +164,10 @@ class Graph:
         except ga.GTSAM_ERRORS as e:
             LOG.warning('marginal of %s failed: %s', ga.key_name(key), e)
             return None
+
+    def num_proj_of(self, key: int) -> int:
+        """Return the number of projection factors on a pose key."""
+        return self.num_proj.get(key, 0)
 
     def specs_of(self, key: int) -> List[int]:
         """Spec ids of the factors touching a key."""
@@ -167,8 +214,11 @@ class Graph:
     def _update(self, new_specs, new_values, remove_ids, post: bool = True) -> List[int]:
         factors = [self.builder.build(s) for s in new_specs]
         slots = [self.slot_of[i] for i in remove_ids]
+        local = {k for s in new_specs for k in s.keys}
+        local.update(k for i in remove_ids for k in self.specs[i].keys)
+        self.touched |= local
         res = self.isam.update(ga.graph(factors), ga.values(new_values), slots,
-                               self._constraints(new_values))
+                               self._constraints(new_values), self._hold(local))
         self._apply_removals(remove_ids)
         ids = []
         for s, slot in zip(new_specs, res.getNewFactorsIndices()):
@@ -177,8 +227,48 @@ class Graph:
         # new factors were linearized at the old linearization point of existing variables;
         # more steps relinearize them consistently
         if post and new_specs:
-            self.iterate(self.post_updates)
+            self.iterate(self.post_updates, local)
         return ids
+
+    def _hold(self, local: Set[int]) -> Optional[gtsam.KeyList]:
+        """Keys iSAM2 must not relinearize: outside ``local`` and within the far thresholds."""
+        if self._far is None or self.estimate.size() == 0:
+            return None
+        keys = np.array(list(self.estimate.keys()), dtype=np.uint64)
+        is_pose = (keys >> np.uint64(56)) == np.uint64(ord('x'))
+        try:
+            delta = self.isam.getDelta()
+            delta.vector([int(keys[0])])
+        except ga.GTSAM_ERRORS as e:  # estimate and iSAM2 disagree: relinearize as usual
+            LOG.warning('iSAM2 delta unavailable (%s); full relinearization check', ga.brief(e))
+            return None
+        held = []
+        for mask, dim, th in ((is_pose, 6, self._far[0]), (~is_pose, 3, self._far[1])):
+            ks = [int(k) for k in keys[mask]]
+            if not ks:
+                continue
+            small = np.all(np.abs(np.asarray(delta.vector(ks)).reshape(-1, dim)) <= th, axis=1)
+            held += [k for k, ok in zip(ks, small) if ok and k not in local]
+            self.num_far_relinearized += int((~small).sum())
+            LOG.debug('relinearization: %d %s keys over the far threshold, %d local',
+                      int((~small).sum()), 'pose' if dim == 6 else 'landmark', len(local))
+        out = gtsam.KeyList()
+        for k in held:
+            out.push_back(k)
+        self.held = self.held or bool(held)
+        self.num_held += len(held)
+        return out
+
+    def settle(self, n: int) -> bool:
+        """If variables were held, run n updates that relinearize everything as iSAM2 would.
+
+        Meant for idle time (a step that added nothing); returns whether it ran.
+        """
+        if not self.held:
+            return False
+        self.held = False
+        self.iterate(max(n, 1))
+        return True
 
     def _constraints(self, new_values: Dict[int, object]):
         """Eliminate landmarks before poses (SfM's Schur order, no landmark fill-in)."""
@@ -190,10 +280,15 @@ class Graph:
     def _register(self, s: FactorSpec, slot: int) -> int:
         i = self._next
         self._next += 1
+        return self._register_as(i, s, slot)
+
+    def _register_as(self, i: int, s: FactorSpec, slot: int) -> int:
         self.specs[i] = s
         self.slot_of[i] = slot
         for k in s.keys:
             self.keys_of.setdefault(k, set()).add(i)
+        if s.kind == 'proj':
+            self.num_proj[s.keys[0]] = self.num_proj.get(s.keys[0], 0) + 1
         return i
 
     def _apply_removals(self, ids: Iterable[int]) -> None:
@@ -203,14 +298,24 @@ class Graph:
             if s is not None:
                 for k in s.keys:
                     self.keys_of.get(k, set()).discard(i)
+                if s.kind == 'proj':
+                    self.num_proj[s.keys[0]] = self.num_proj.get(s.keys[0], 1) - 1
 
-    def iterate(self, n: int) -> None:
-        """Run n extra iSAM2 updates (each one more Gauss-Newton step)."""
+    def iterate(self, n: int, local: Optional[Set[int]] = None) -> None:
+        """Run n extra iSAM2 updates (each one more Gauss-Newton step).
+
+        With local relinearization on, ``local`` (default: all) are the keys that may be
+        relinearized at the normal thresholds.
+        """
         if n <= 0:
             return
         for _ in range(n):
             try:
-                self.isam.update()
+                if local is None:
+                    self.isam.update()
+                else:
+                    self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None,
+                                     self._hold(local))
             except ga.GTSAM_ERRORS as e:
                 self.num_failures += 1
                 LOG.warning('extra iSAM2 update failed (%s); rebuilding', ga.brief(e))
@@ -221,19 +326,21 @@ class Graph:
     def rebuild(self, init: Optional[gtsam.Values] = None) -> None:
         """Recreate iSAM2 from all specs at ``init`` (default: the last estimate).
 
-        Specs whose variables have no value, and (on failure) the specs touching the variable
-        GTSAM names, are dropped until the system solves.
+        Specs whose variables have no value, projections of points behind their camera at
+        ``init`` (with the landmarks they leave under-constrained) and, on failure, the specs
+        touching the variable GTSAM names are dropped until the system solves.
         """
         self.num_rebuilds += 1
         init = self.estimate if init is None else init
         specs = {i: s for i, s in self.specs.items() if all(init.exists(k) for k in s.keys)}
+        specs = self._drop_behind(specs, init)
         for _ in range(self.max_rebuilds + 2):
             ids = sorted(specs)
             used = {k for i in ids for k in specs[i].keys}
             vals = gtsam.Values()
             for k in used:
                 vals.insert(k, ga.value_of(init, k))
-            self.isam = ga.isam2(*self._relin)
+            self.isam = _isam2(*self._relin)
             try:
                 res = self.isam.update(ga.graph(self.builder.build(specs[i]) for i in ids),
                                        vals)
@@ -245,15 +352,46 @@ class Graph:
                     raise
                 specs = {i: s for i, s in specs.items() if bad not in s.keys}
                 continue
-            self.specs, self.slot_of, self.keys_of = {}, {}, {}
+            self.specs, self.slot_of, self.keys_of, self.num_proj = {}, {}, {}, {}
             for i, slot in zip(ids, res.getNewFactorsIndices()):
-                self.specs[i] = specs[i]
-                self.slot_of[i] = int(slot)
-                for k in specs[i].keys:
-                    self.keys_of.setdefault(k, set()).add(i)
+                self._next = max(self._next, i + 1)
+                self._register_as(i, specs[i], int(slot))
             self.estimate = self.isam.calculateEstimate()
+            self.held = False
             return
         raise RuntimeError('iSAM2 rebuild did not converge to a solvable system')
+
+    @staticmethod
+    def _drop_behind(specs: Dict[int, FactorSpec], init: gtsam.Values) -> Dict[int, FactorSpec]:
+        """Without projections of points behind the camera (GTSAM gives them no Jacobian).
+
+        A landmark left with fewer than two projections and no point prior goes entirely.
+        """
+        proj = [i for i, s in specs.items() if s.kind == 'proj']
+        if not proj:
+            return specs
+        poses: Dict[int, np.ndarray] = {}
+        for i in proj:
+            k = specs[i].keys[0]
+            if k not in poses:
+                poses[k] = ga.matrix(init.atPose3(k))
+        T = np.stack([poses[specs[i].keys[0]] for i in proj])
+        X = np.stack([np.asarray(init.atPoint3(specs[i].keys[1])) for i in proj])
+        z = np.einsum('ni,ni->n', T[:, :3, 2], X - T[:, :3, 3])
+        behind = {i for i, zi in zip(proj, z) if not zi > 0}
+        if not behind:
+            return specs
+        n_obs: Dict[int, int] = {}
+        for i in proj:
+            if i not in behind:
+                n_obs[specs[i].keys[1]] = n_obs.get(specs[i].keys[1], 0) + 1
+        anchored = {s.keys[0] for s in specs.values() if s.kind == 'point_prior'}
+        gone = {specs[i].keys[1] for i in behind}
+        gone = {k for k in gone if n_obs.get(k, 0) < 2 and k not in anchored}
+        LOG.warning('rebuild: %d projections behind their camera dropped, %d landmarks with '
+                    'them', len(behind), len(gone))
+        return {i: s for i, s in specs.items()
+                if i not in behind and not any(k in gone for k in s.keys)}
 
     def batch_refine(self, max_iterations: int) -> float:
         """Full LM over all factors, then iSAM2 restarted there; returns the final error."""

@@ -112,7 +112,10 @@ class Mapper:
         self.builder = FactorBuilder(c.pixel_sigma_px, c.huber_k)
         self.graph = Graph(self.builder, c.relinearize_threshold, c.relinearize_skip,
                            c.max_rebuilds_per_step, c.post_updates,
-                           c.landmark_relinearize_threshold_m or None)
+                           c.landmark_relinearize_threshold_m or None,
+                           c.far_relinearize_factor, c.far_relinearize_translation_m,
+                           c.relinearize_translation_m or None)
+        self.graph.pose_last = c.landmarks_before_poses
         self.tracks = Tracks()
         self.images: Dict[Hashable, _Img] = {}
         self.by_idx: List[_Img] = []
@@ -129,7 +132,11 @@ class Mapper:
         self.num_registrations = 0
         self.last_update_s = 0.0
         self._reported: Dict[Hashable, np.ndarray] = {}
-        self._cov_cache: Dict[int, np.ndarray] = {}
+        # pose key -> body-frame marginal, recomputed a few per step: first the stale ones
+        # (touched by factors since), then the oldest; idle steps drop them all
+        self._cov_cache: Dict[int, Optional[np.ndarray]] = {}
+        self._cov_stale: Dict[int, None] = {}  # ordered set
+        self._rebuilds_seen = 0
 
     # ------------------------------------------------------------------ inputs
     def add_image(self, o: ImageObservation) -> bool:
@@ -319,15 +326,47 @@ class Mapper:
                 if not self._register_next(res):
                     break
         self._place_prior_only(res)
-        if res.registered or res.prior_only:
+        idle = not (res.registered or res.prior_only)
+        if not idle:
             self.graph.iterate(c.extra_updates)
-            self._cov_cache.clear()
+        else:  # idle time: relinearize the held variables, refresh the marginals
+            self.graph.settle(c.post_updates + 1)
+        self._expire_covariances(idle)
         if c.batch_every_n_images and res.registered and \
                 self.num_registrations // c.batch_every_n_images != \
                 (self.num_registrations - len(res.registered)) // c.batch_every_n_images:
             self.graph.batch_refine(c.batch_max_iterations)
         if not self.geo:
             self._update_alignment()
+
+    def _mark_stale_covariances(self) -> None:
+        """Mark the marginals of poses that factors touched as stale (drop all on a rebuild)."""
+        g = self.graph
+        if g.num_rebuilds != self._rebuilds_seen:
+            self._rebuilds_seen = g.num_rebuilds
+            self._cov_cache.clear()
+            self._cov_stale.clear()
+        for k in g.touched:
+            if k in self._cov_cache:
+                self._cov_stale[k] = None
+        g.touched.clear()
+
+    def _expire_covariances(self, idle: bool) -> None:
+        """Per step: drop a few stale (then old) marginals; all of them when idle."""
+        self._mark_stale_covariances()
+        if idle or self.cfg.extra_updates:
+            self._cov_cache.clear()
+            self._cov_stale.clear()
+            return
+        for _ in range(self.cfg.covariance_refresh_per_step):
+            if self._cov_stale:
+                k = next(iter(self._cov_stale))
+                del self._cov_stale[k]
+            elif self._cov_cache:
+                k = next(iter(self._cov_cache))
+            else:
+                break
+            self._cov_cache.pop(k, None)
 
     # ------------------------------------------------------------------ initialization
     def _init_candidates(self) -> List[Tuple[int, _Img, _Img]]:
@@ -484,7 +523,6 @@ class Mapper:
         """Send factors to iSAM2 and undo the bookkeeping of the ones it dropped."""
         rebuilds = self.graph.num_rebuilds
         ids = self.graph.update(specs, vals, remove, post)
-        self._cov_cache.clear()
         dropped = [s for s, i in zip(specs, ids) if i is None]
         if self.graph.num_rebuilds != rebuilds:
             self._sync_with_graph()
@@ -506,10 +544,16 @@ class Mapper:
             if img.slot is not None and not self.graph.has(self._pose_key(img)):
                 LOG.warning('image %s lost from the graph; waiting again', img.obs.image_id)
                 img.state, img.slot = WAITING, None
-        for lm in [lm for lm in self._lm_table if not self.graph.has(ga.landmark_key(lm))]:
-            for i in list(self._lm_table[lm]):
+        kept = {(s.data['lm'], s.data['img']) for s in self.graph.specs.values()
+                if s.kind == 'proj'}
+        for lm in list(self._lm_table):
+            if not self.graph.has(ga.landmark_key(lm)):
+                for i in list(self._lm_table[lm]):
+                    self._unobserve(lm, i)
+                del self._lm_table[lm]
+                continue
+            for i in [i for i in self._lm_table[lm] if (lm, i) not in kept]:
                 self._unobserve(lm, i)
-            del self._lm_table[lm]
 
     # ------------------------------------------------------------------ registration
     def _correspondences(self, img: _Img, reg: Dict[int, _Img]) -> Tuple[np.ndarray, np.ndarray]:
@@ -743,7 +787,7 @@ class Mapper:
             self._commit(add, {}, sorted(set(remove)), post=False)
 
     def _num_proj(self, pkey: int) -> int:
-        return sum(self.graph.specs[i].kind == 'proj' for i in self.graph.specs_of(pkey))
+        return self.graph.num_proj_of(pkey)
 
     def _reproj_errors(self, sids: List[int]) -> np.ndarray:
         """Reprojection errors (px) of projection specs, vectorized (inf behind the camera)."""
@@ -859,9 +903,9 @@ class Mapper:
         cov = None
         if with_cov:
             if key not in self._cov_cache:
-                m = self.graph.marginal(key)
-                self._cov_cache[key] = None if m is None else ga.pose_cov_to_ros(m, T[:3, :3])
-            cov = self._cov_cache[key]
+                self._cov_cache[key] = self.graph.marginal(key)
+            m = self._cov_cache[key]
+            cov = None if m is None else ga.pose_cov_to_ros(m, T[:3, :3])
         if not self.geo and self.alignment is not None:
             s, R, t = self.alignment
             T2 = np.eye(4)
@@ -877,6 +921,7 @@ class Mapper:
     def poses(self, with_covariance: Optional[bool] = None) -> Dict[Hashable, PoseResult]:
         """Every placed image's pose (map frame; local frame in Variant A until aligned)."""
         wc = self.cfg.compute_covariance if with_covariance is None else with_covariance
+        self._mark_stale_covariances()
         out = {}
         for img in self.by_idx:
             r = self._pose_of(img, wc)
