@@ -25,6 +25,8 @@ class MapperConfig:
                                        'local map, Sim(3)-aligned to the priors for output')
     # initialization
     init_min_inliers: int = _f(30, 'essential-matrix inliers needed by the initial pair', 8)
+    init_min_baseline_sigmas: float = _f(2.0, 'prior baseline of the initial pair in prior sigmas '
+                                         '(geo frame: the priors set its scale)', 0.0, 100.0)
     init_min_tri_angle_deg: float = _f(1.0, 'median triangulation angle of the initial pair',
                                        0.0, 30.0)
     init_max_pairs: int = _f(10, 'candidate initial pairs tried per step', 1)

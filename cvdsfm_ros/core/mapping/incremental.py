@@ -376,8 +376,15 @@ class Mapper:
             ia, ib = self.by_idx[a], self.by_idx[b]
             if len(m) < c.init_min_inliers or REGISTERED in (ia.state, ib.state):
                 continue
-            if self.geo and (ia.prior is None or ib.prior is None):
-                continue
+            if self.geo:
+                if ia.prior is None or ib.prior is None:
+                    continue
+                # The priors set the pair's scale: their baseline must stand out of their noise.
+                pa, pb = ia.prior, ib.prior
+                sigma = np.sqrt((np.trace(pa.covariance[:2, :2]) +
+                                 np.trace(pb.covariance[:2, :2])) / 2.0)
+                if np.hypot(pb.x_m - pa.x_m, pb.y_m - pa.y_m) < c.init_min_baseline_sigmas * sigma:
+                    continue
             out.append((len(m), ia, ib))
         out.sort(key=lambda x: (-x[0], x[1].idx, x[2].idx))
         return out[:c.init_max_pairs]
