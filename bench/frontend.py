@@ -1,7 +1,7 @@
 """Benchmark the feature front end: speed per preset and size, and match quality.
 
 Prints a Markdown table. Speed: median of ``--runs`` runs of one extraction (per image) and one
-match (per pair) on real images of /work/shared/data. Quality: verified inliers on real
+match (per pair) on real images of ../shared/data. Quality: verified inliers on real
 overlapping pairs (consecutive Brighton drone images, consecutive Lund ground photos), and the
 share of tentative matches within 2 px of the true position on synthetic pairs made by warping
 a real image with a known homography. With ``--world`` (a ``cvdsfm synth`` folder), also

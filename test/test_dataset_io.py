@@ -211,7 +211,7 @@ def test_dji_yaw_convention():
 def _shared(name: str) -> Path:
     path = DATA / name
     if not (path / 'gt_gps.csv').is_file():
-        pytest.skip(f'shared data {path} not present (needs /work/shared/data)')
+        pytest.skip(f'shared data {path} not present (beside the checkout)')
     return path
 
 

@@ -410,7 +410,7 @@ def test_real_set_eval_with_ortho_plot(tmp_path, capsys):
     """The DJI set scored against noisy copies of its GPS, plotted over its ortho raster."""
     data = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'ci_brighton_small'
     if not (data / 'gt_gps.csv').is_file():
-        pytest.skip(f'shared data {data} not present (needs /work/shared/data)')
+        pytest.skip(f'shared data {data} not present (beside the checkout)')
     from cvdsfm_ros.core.dataset_io import load_dataset
     from cvdsfm_ros.core.evalplot import plot_top_view
     ds = load_dataset(data)

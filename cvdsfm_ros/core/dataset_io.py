@@ -4,7 +4,7 @@ Two layouts are detected automatically:
 
 - a synthetic world (``world.json`` + ``frames.csv``, written by ``cvdsfm synth``), whose
   frames carry exact ground-truth poses;
-- a real set (``images/`` + ``gt_gps.csv``, /work/shared/data/README.md), whose EXIF GPS is
+- a real set (``images/`` + ``gt_gps.csv``, see the data set's README), whose EXIF GPS is
   the ground truth. Its ``#`` comment lines name the UTM EPSG code and the ENU origin
   (``lat0=.. lon0=.. h0=..``), which becomes the datum. The CSV's ``enu_*`` columns agree with
   :class:`LocalFrame` at that origin to the CSV's rounding (1 mm on the shared sets); they are
