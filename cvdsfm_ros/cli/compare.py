@@ -27,24 +27,14 @@ LABELS = {'cvdsfm': 'cvdsfm (ours)', 'variant_a': 'cvdsfm Variant A (no cross-vi
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``cvdsfm compare``."""
+    from cvdsfm_ros.cli.run import add_input_arguments
     parser.add_argument('dataset', type=Path, help='synthetic world or real set folder')
     parser.add_argument('--out', type=Path, required=True, help='output folder')
     parser.add_argument('--features', default='disk+lightglue',
                         help='feature preset of the cvdsfm rows')
     parser.add_argument('--methods', nargs='+', choices=METHODS, default=list(METHODS),
                         help='methods to run, in this order')
-    gps = parser.add_mutually_exclusive_group()
-    gps.add_argument('--no-gps', action='store_true', help='use no GPS at all')
-    gps.add_argument('--gps', type=Path, default=None, metavar='FILE',
-                     help='GPS input from a CSV (image, lat, lon, alt), separate from the truth')
-    gps.add_argument('--gps-from-truth', action='store_true',
-                     help='use the ground truth positions as GPS input (add --gps-noise!)')
-    parser.add_argument('--gps-noise', type=float, default=0.0, metavar='SIGMA_M',
-                        help='perturb the GPS input by this Gaussian sigma per axis, metres')
-    parser.add_argument('--gps-sigma', type=float, default=None, metavar='M',
-                        help='GPS standard deviation to assume where the dataset has none')
-    parser.add_argument('--seed', type=int, default=0, help='seed of the GPS perturbation')
-    parser.add_argument('--max-images', type=int, default=0, help='use only the first N images')
+    add_input_arguments(parser)
     parser.add_argument('--threads', type=int, default=2, help='COLMAP CPU threads')
     parser.add_argument('--no-progress', action='store_true', help='no progress bars')
 

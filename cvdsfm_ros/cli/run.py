@@ -21,13 +21,8 @@ import numpy as np
 from cvdsfm_ros.cli import CliError
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare the options of ``cvdsfm run``."""
-    parser.add_argument('dataset', type=Path, help='synthetic world or real set folder')
-    parser.add_argument('--out', type=Path, required=True, help='output folder')
-    parser.add_argument('--features', default='disk+lightglue', help='feature preset')
-    parser.add_argument('--no-prior', action='store_true',
-                        help='no cross-view prior (the paper\'s Variant A)')
+def add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the GPS-input and image-selection options shared with ``cvdsfm compare``."""
     gps = parser.add_mutually_exclusive_group()
     gps.add_argument('--no-gps', action='store_true', help='use no GPS at all')
     gps.add_argument('--gps', type=Path, default=None, metavar='FILE',
@@ -40,6 +35,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='GPS standard deviation to assume where the dataset has none')
     parser.add_argument('--seed', type=int, default=0, help='seed of the GPS perturbation')
     parser.add_argument('--max-images', type=int, default=0, help='use only the first N images')
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``cvdsfm run``."""
+    parser.add_argument('dataset', type=Path, help='synthetic world or real set folder')
+    parser.add_argument('--out', type=Path, required=True, help='output folder')
+    parser.add_argument('--features', default='disk+lightglue', help='feature preset')
+    parser.add_argument('--no-prior', action='store_true',
+                        help='no cross-view prior (the paper\'s Variant A)')
+    add_input_arguments(parser)
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
