@@ -8,9 +8,7 @@ when there is no confident estimate.
 
 from __future__ import annotations
 
-import collections
 import threading
-import time
 from typing import Any, Dict, Optional
 
 import numpy as np
@@ -24,6 +22,7 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, i
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import (camera_info_to_intrinsics, covariance3_to_list,
                                           tile_from_msg)
+from cvdsfm_ros.nodes.fixes import FixBuffer
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 
@@ -46,9 +45,7 @@ class CrossViewPriorNode(Node):
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
         self.intrinsics: Dict[str, Optional[Intrinsics]] = {}
-        self.fixes: Dict[str, collections.deque] = {v: collections.deque(maxlen=200)
-                                                    for v in self.vehicles.names}
-        self.fix_lock = threading.Condition()
+        self.fixes = FixBuffer(self.frame, self.vehicles.names)
         self.raster = None
         self.estimators: Dict[str, Any] = {}
         self._load_core()
@@ -92,39 +89,12 @@ class CrossViewPriorNode(Node):
                 SENSOR_QOS)
             self.create_subscription(
                 NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
-                lambda m, v=vehicle: self._on_fix(v, m), SENSOR_QOS)
+                lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
 
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if not self.estimators:
             return
         self.worker.put((vehicle, msg))
-
-    def _on_fix(self, vehicle: str, msg: Any) -> None:
-        if not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
-            return
-        e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
-        var = float(max(msg.position_covariance[0], msg.position_covariance[4]))
-        with self.fix_lock:
-            self.fixes[vehicle].append((stamp_to_ns(msg.header.stamp),
-                                        np.array([float(e), float(n)]),
-                                        float(np.sqrt(var)) if var > 0 else None, float(u)))
-            self.fix_lock.notify_all()
-
-    def _fix_for(self, vehicle: str, stamp_ns: int) -> Optional[tuple]:
-        """Return (xy, sigma, up) of the fix nearest the image's stamp.
-
-        Waits (on the worker thread) up to fix_wait_s for a fix at or after the stamp, since a
-        vehicle's fix and image of the same instant may arrive in either order.
-        """
-        deadline = time.monotonic() + self.cfg.fix_wait_s
-        with self.fix_lock:
-            while (not self.fixes[vehicle] or self.fixes[vehicle][-1][0] < stamp_ns) and \
-                    time.monotonic() < deadline:
-                self.fix_lock.wait(0.05)
-            best = min(self.fixes[vehicle], key=lambda f: abs(f[0] - stamp_ns), default=None)
-        if best is None or abs(best[0] - stamp_ns) > self.cfg.fix_max_age_s * 1e9:
-            return None
-        return best[1], best[2], best[3]
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg = item
@@ -165,10 +135,11 @@ class CrossViewPriorNode(Node):
         else:
             image = decode_compressed(bytes(msg.data), msg.format)
         gps_xy, sigma, altitude = None, None, None
-        fix = self._fix_for(vehicle, stamp_to_ns(msg.header.stamp))
+        fix = self.fixes.nearest(vehicle, stamp_to_ns(msg.header.stamp), self.cfg.fix_max_age_s,
+                                 self.cfg.fix_wait_s)
         if fix is not None:
-            gps_xy, sigma, altitude = fix
-            altitude = altitude if kind == 'aerial' else None
+            gps_xy, sigma = fix.enu_m[:2], fix.sigma_h_m
+            altitude = float(fix.enu_m[2]) if kind == 'aerial' else None
         est = estimate_prior(self.estimators[kind], self._tile, image,
                              self.intrinsics.get(vehicle), kind, gps_xy, sigma,
                              altitude_m=altitude)

@@ -20,6 +20,7 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, i
                                      run_node, stamp_to_ns, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
+from cvdsfm_ros.nodes.fixes import FixBuffer
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
@@ -57,7 +58,7 @@ class FeatureMatcher(Node):
         self.lock = threading.Lock()
         self.seen: List[_Seen] = []
         self.intrinsics: Dict[str, Any] = {}
-        self.last_fix_enu: Dict[str, np.ndarray] = {}
+        self.fixes = FixBuffer(self.frame, self.vehicles.names)
         self.rejected = 0
         try:
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
@@ -90,21 +91,16 @@ class FeatureMatcher(Node):
                 lambda m, v=vehicle: self._on_info(v, m), SENSOR_QOS)
             self.create_subscription(
                 NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
-                lambda m, v=vehicle: self._on_fix(v, m), SENSOR_QOS)
+                lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
 
-    def _on_fix(self, vehicle: str, msg: Any) -> None:
-        if not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
-            return
-        e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
-        self.last_fix_enu[vehicle] = np.array([float(e), float(n), float(u)])
-
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if self.pipeline is None:
             return
-        self.worker.put((vehicle, msg, self.last_fix_enu.get(vehicle)))
+        fix = self.fixes.latest(vehicle)
+        self.worker.put((vehicle, msg, None if fix is None else fix.enu_m))
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         self.rejected += 1

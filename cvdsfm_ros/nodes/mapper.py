@@ -9,7 +9,6 @@ latched PointCloud2 of the landmarks and a MapperStatus.
 
 from __future__ import annotations
 
-import collections
 import threading
 import time
 from typing import Any, Dict, List, Optional, Tuple
@@ -23,6 +22,7 @@ from cvdsfm_ros.nodes.common import (LATCHED_QOS, POSE_QOS, RELIABLE_QOS, SENSOR
                                      declare_config, ns_to_stamp, run_node, stamp_to_ns,
                                      vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
+from cvdsfm_ros.nodes.fixes import FixBuffer
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
                                         ros_covariance, static_datum_transform)
 
@@ -87,13 +87,12 @@ class MapperNode(Node):
                                  RELIABLE_QOS)
         self.create_subscription(CrossViewPrior, self.cfg.prior_topic, self._on_prior,
                                  RELIABLE_QOS)
-        self.fixes: Dict[str, collections.deque] = {v: collections.deque(maxlen=200)
-                                                    for v in self.vehicles.names}
+        self.fixes = FixBuffer(self.frame, self.vehicles.names)
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
         for v in self.vehicles.names:
             self.create_subscription(NavSatFix, vehicle_topic(v, self.vehicles.fix_topic),
-                                     lambda m, v=v: self._on_fix(v, m), SENSOR_QOS)
+                                     lambda m, v=v: self.fixes.add(v, m), SENSOR_QOS)
         self.create_timer(0.2, self._step)
         self.create_timer(1.0, self._publish_status)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
@@ -128,22 +127,10 @@ class MapperNode(Node):
                     self.gps_fallback[msg.image_id] = (time.monotonic() +
                                                        self.cfg.prior_wait_s, prior)
 
-    def _on_fix(self, vehicle: str, msg: Any) -> None:
-        if not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
-            return
-        e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
-        var = float(max(msg.position_covariance[0], msg.position_covariance[4]))
-        sigma = float(np.sqrt(var)) if var > 0 else None
-        self.fixes[vehicle].append((stamp_to_ns(msg.header.stamp),
-                                    np.array([float(e), float(n), float(u)]), sigma))
-
     def _gps_of(self, vehicle: str, stamp_ns: int) -> Tuple[Optional[np.ndarray], Any]:
-        """Return the fix nearest in time to an image (within fix_max_age_s), else None."""
-        best = min(self.fixes.get(vehicle, ()), key=lambda f: abs(f[0] - stamp_ns),
-                   default=None)
-        if best is None or abs(best[0] - stamp_ns) > self.cfg.fix_max_age_s * 1e9:
-            return None, None
-        return best[1], best[2]
+        """Return (ENU position, sigma) of the fix nearest an image in time, else (None, None)."""
+        fix = self.fixes.nearest(vehicle, stamp_ns, self.cfg.fix_max_age_s)
+        return (None, None) if fix is None else (fix.enu_m, fix.sigma_h_m)
 
     def _on_matches(self, msg: Any) -> None:
         if self.mapper is None:
