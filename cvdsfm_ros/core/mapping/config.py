@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+from cvdsfm_ros.core.config import cfg_field
 
 
-def _f(default, help_text: str, lo=None, hi=None, choices=None):
-    """Build a dataclass field with the metadata the ROS nodes turn into descriptors."""
-    meta = {'help': help_text}
-    if lo is not None:
-        meta['min'] = lo
-    if hi is not None:
-        meta['max'] = hi
-    if choices is not None:
-        meta['choices'] = choices
-    return field(default=default, metadata=meta)
+_f = cfg_field  # field with help text, range and choices metadata
 
 
 @dataclass(frozen=True)
