@@ -66,15 +66,22 @@ def calibration(fx: float, fy: float, cx: float, cy: float) -> gtsam.Cal3_S2:
 
 
 def isam2(relinearize_threshold: float, relinearize_skip: int,
-          landmark_threshold: Optional[float] = None) -> gtsam.ISAM2:
-    """Create a fresh ISAM2 instance (optionally a separate landmark relinearize threshold)."""
+          landmark_threshold: Optional[float] = None,
+          translation_threshold: Optional[float] = None) -> gtsam.ISAM2:
+    """Create a fresh ISAM2 instance.
+
+    Optional separate relinearize thresholds for landmarks and for pose translations (pose
+    tangent order [rotation x3, translation x3]); without them one threshold serves all.
+    """
     params = gtsam.ISAM2Params()
-    if landmark_threshold is None:
+    if landmark_threshold is None and translation_threshold is None:
         params.setRelinearizeThreshold(relinearize_threshold)
     else:
+        t = relinearize_threshold if translation_threshold is None else translation_threshold
+        lm = relinearize_threshold if landmark_threshold is None else landmark_threshold
         th = gtsam.ISAM2ThresholdMap()
-        th.insert(('x', np.full(6, relinearize_threshold)))
-        th.insert(('l', np.full(3, landmark_threshold)))
+        th.insert(('x', np.r_[[relinearize_threshold] * 3, [t] * 3]))
+        th.insert(('l', np.full(3, lm)))
         params.setRelinearizeThreshold(th)
     params.relinearizeSkip = relinearize_skip
     return gtsam.ISAM2(params)

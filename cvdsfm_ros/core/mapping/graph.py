@@ -88,20 +88,6 @@ class FactorBuilder:
         raise ValueError(f'unknown factor kind {s.kind!r}')
 
 
-def _isam2(threshold: float, skip: int, landmark_threshold: Optional[float],
-           translation_threshold: Optional[float]) -> gtsam.ISAM2:
-    """Fresh iSAM2; pose thresholds [rotation x3, translation x3], then landmarks."""
-    if translation_threshold is None:
-        return ga.isam2(threshold, skip, landmark_threshold)
-    th = gtsam.ISAM2ThresholdMap()
-    th.insert(('x', np.r_[[threshold] * 3, [translation_threshold] * 3]))
-    th.insert(('l', np.full(3, threshold if landmark_threshold is None else landmark_threshold)))
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(th)
-    params.relinearizeSkip = skip
-    return gtsam.ISAM2(params)
-
-
 class Graph:
     """iSAM2 over a set of factor specs, with fault recovery."""
 
@@ -131,7 +117,7 @@ class Graph:
         self.num_far_relinearized = 0
         self.held = False  # some variable was held at a stale linearization point
         self.num_held = 0  # keys held, summed over updates
-        self.isam = _isam2(*self._relin)
+        self.isam = ga.isam2(*self._relin)
         self.specs: Dict[int, FactorSpec] = {}
         self.slot_of: Dict[int, int] = {}  # spec id -> iSAM2 factor index
         self.keys_of: Dict[int, Set[int]] = {}  # key -> spec ids
@@ -340,7 +326,7 @@ class Graph:
             vals = gtsam.Values()
             for k in used:
                 vals.insert(k, ga.value_of(init, k))
-            self.isam = _isam2(*self._relin)
+            self.isam = ga.isam2(*self._relin)
             try:
                 res = self.isam.update(ga.graph(self.builder.build(specs[i]) for i in ids),
                                        vals)
