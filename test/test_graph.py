@@ -125,3 +125,129 @@ def test_feature_matcher_survives_a_corrupt_image(tiny_world):
         proc.terminate()
         out = proc.communicate(timeout=20)[0]
     assert 'dropped image ground0/1000000000' in out, out[-2000:]
+
+
+def _pose_msg(T, sigma_m, sigma_yaw_rad, stamp):  # noqa: N803
+    """Build the PoseWithCovarianceStamped of a camera pose as the mapper publishes it."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from cvdsfm_ros.nodes.pose_msgs import matrix_to_pose
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, 'map'
+    msg.pose.pose = matrix_to_pose(T)
+    msg.pose.covariance = [float(v) for v in np.diag(
+        [sigma_m ** 2] * 3 + [sigma_yaw_rad ** 2] * 3).reshape(36)]
+    return msg
+
+
+def test_map_pose_buffer_grows_uncertainty_with_age():
+    """The mapper pose stands in for a fix with sigma + speed * dt; too old or unknown: none."""
+    from builtin_interfaces.msg import Time
+    from cvdsfm_ros.core.types import yaw_of_rotation
+    from cvdsfm_ros.nodes.fixes import MapPoseBuffer
+    from cvdsfm_ros.core.rotations import rot_z
+    T = np.eye(4)
+    T[:3, :3] = rot_z(0.7) @ np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)
+    T[:3, 3] = [12.0, -3.0, 1.6]
+    buf = MapPoseBuffer(['ground0'], speed_mps=5.0, yaw_rate_rad_s=0.1)
+    buf.add('ground0', _pose_msg(T, 0.5, 0.02, Time(sec=10)))
+    buf.add('other', _pose_msg(T, 0.5, 0.02, Time(sec=10)))  # not a configured vehicle
+    c = buf.coarse('ground0', 12 * 10 ** 9, max_age_s=5.0)
+    assert c is not None
+    np.testing.assert_allclose(c.enu_m, [12.0, -3.0, 1.6])
+    assert c.sigma_h_m == pytest.approx(0.5 + 5.0 * 2.0)
+    assert c.yaw_rad == pytest.approx(yaw_of_rotation(T[:3, :3]), abs=1e-9)
+    assert c.sigma_yaw_rad == pytest.approx(0.02 + 0.1 * 2.0)
+    assert buf.coarse('ground0', 16 * 10 ** 9, max_age_s=5.0) is None
+    assert buf.coarse('other', 10 * 10 ** 9, max_age_s=5.0) is None
+    unknown = _pose_msg(T, 0.5, 0.02, Time(sec=11))
+    unknown.pose.covariance = [float(v) for v in -np.eye(6).reshape(36)]
+    buf.add('ground0', unknown)
+    assert buf.coarse('ground0', 11 * 10 ** 9, max_age_s=5.0) is None
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
+    """No fix: a ground image gets no estimate; with the vehicle's map pose it is searched.
+
+    A drone image without a fix is located from the drone's (noisy) map pose to within metres.
+    """
+    import cv2
+    from rclpy.qos import qos_profile_sensor_data
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from cvdsfm_ros.core.dataset_io import load_dataset
+    from cvdsfm_ros.msg import CrossViewPrior
+    from cvdsfm_ros.nodes.common import POSE_QOS, RELIABLE_QOS
+    from cvdsfm_ros.nodes.conversions import image_to_msg
+    ds = load_dataset(tiny_world)
+    d = json.loads((tiny_world / 'world.json').read_text())['datum']
+    ground = next(f for f in ds.frames if f.kind == 'ground')
+    drone = next(f for f in ds.frames if f.kind == 'aerial')
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'cvdsfm_ros.nodes.cross_view_prior', '--ros-args',
+         '-p', f'raster_path:={tiny_world / "satellite.tif"}',
+         '-p', f'datum.lat_deg:={d["lat_deg"]}', '-p', f'datum.lon_deg:={d["lon_deg"]}',
+         '-p', f'datum.alt_m:={d.get("alt_m", 0.0)}',
+         '-p', f'vehicles.names:=[{ground.vehicle},{drone.vehicle}]',
+         '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'fix_wait_s:=0.0',
+         '-p', 'map_pose_speed_mps:=0.0'],
+        cwd=REPO, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rclpy.init()
+    try:
+        node = rclpy.create_node('cross_view_prior_test')
+        got = []
+        node.create_subscription(CrossViewPrior, 'cross_view/prior', got.append, RELIABLE_QOS)
+        pubs, infos, poses = {}, {}, {}
+        for f in (ground, drone):
+            v = f.vehicle
+            pubs[v] = node.create_publisher(Image, f'/{v}/image', qos_profile_sensor_data)
+            infos[v] = node.create_publisher(CameraInfo, f'/{v}/camera_info',
+                                             qos_profile_sensor_data)
+            poses[v] = node.create_publisher(
+                type(_pose_msg(np.eye(4), 1.0, 0.1, Time())), f'/{v}/localization/pose',
+                POSE_QOS)
+        deadline = time.monotonic() + 60
+        while any(p.get_subscription_count() == 0 for p in pubs.values()) and \
+                time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+
+        def send(f, sec):
+            k = f.intrinsics
+            info = CameraInfo(width=k.width_px, height=k.height_px)
+            info.k = [k.fx_px, 0.0, k.cx_px, 0.0, k.fy_px, k.cy_px, 0.0, 0.0, 1.0]
+            infos[f.vehicle].publish(info)
+            rclpy.spin_once(node, timeout_sec=0.2)
+            rgb = cv2.imread(str(ds.image_path(f)))[..., ::-1]
+            n = len(got)
+            pubs[f.vehicle].publish(image_to_msg(rgb, Time(sec=sec), 'cam'))
+            end = time.monotonic() + 90
+            while len(got) == n and time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.1)
+            assert len(got) > n, 'no CrossViewPrior came back'
+            return got[-1]
+
+        first = send(ground, 100)
+        assert not first.valid and 'coarse position' in first.reason
+        rng = np.random.default_rng(0)
+        for f, sec in ((ground, 101), (drone, 102)):
+            T = np.array(f.T_map_cam, float)
+            T[:2, 3] += rng.normal(0.0, 2.0, 2)
+            poses[f.vehicle].publish(_pose_msg(T, 2.0, 0.05, Time(sec=sec)))
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        second = send(ground, 101)
+        assert 'coarse position' not in second.reason
+        aerial = send(drone, 102)
+        assert aerial.valid, aerial.reason
+        err = np.hypot(aerial.x_m - drone.T_map_cam[0, 3], aerial.y_m - drone.T_map_cam[1, 3])
+        assert err < 3.0
+        assert proc.poll() is None, 'the node died'
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+        proc.terminate()
+        out = proc.communicate(timeout=20)[0]
+    assert 'Traceback' not in out, out[-3000:]

@@ -89,6 +89,14 @@ class CrossViewNodeConfig:
                            min=0.0, max=10.0)
     fix_max_age_s: float = _f(1.0, 'a fix this close in time to an image is its GPS',
                               min=0.0, max=60.0)
+    map_pose_topic: str = _f('localization/pose', 'mapper pose per vehicle: the coarse position '
+                             'when an image has no fix (empty: not used)', read_only=True)
+    map_pose_max_age_s: float = _f(10.0, 'a mapper pose at most this old stands in for a fix',
+                                   min=0.0, max=3600.0)
+    map_pose_speed_mps: float = _f(10.0, 'position uncertainty growth per second since the '
+                                   'mapper pose', min=0.0, max=500.0)
+    map_pose_yaw_rate_deg_s: float = _f(20.0, 'yaw uncertainty growth per second since the '
+                                        'mapper pose', min=0.0, max=720.0)
     queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
                          min=1, max=1000)
     aerial_estimator: str = _f('aerial_homography', 'estimator for drone images',

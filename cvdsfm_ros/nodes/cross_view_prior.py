@@ -1,6 +1,7 @@
 """cross_view_prior: registers each ground or drone image against the satellite tile.
 
-For every image with a coarse position (its NavSatFix, else a search over the whole tile) it
+For every image with a coarse position (its NavSatFix, else the mapper's latest pose of that
+vehicle with an uncertainty grown by the time since, else a search over the whole tile) it
 estimates the camera's (x, y, yaw) in the map frame with a covariance and a confidence, and
 publishes a CrossViewPrior with the image's stamp; or one with ``valid = false`` and the reason
 when there is no confident estimate.
@@ -8,6 +9,7 @@ when there is no confident estimate.
 
 from __future__ import annotations
 
+import math
 import threading
 from typing import Any, Dict, Optional
 
@@ -17,12 +19,12 @@ from rclpy.node import Node
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
 from cvdsfm_ros.core.types import Intrinsics
-from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, image_id,
-                                     run_node, stamp_to_ns, vehicle_topic)
+from cvdsfm_ros.nodes.common import (POSE_QOS, RELIABLE_QOS, SENSOR_QOS, declare_config,
+                                     image_id, run_node, stamp_to_ns, vehicle_topic)
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import (camera_info_to_intrinsics, covariance3_to_list,
                                           tile_from_msg)
-from cvdsfm_ros.nodes.fixes import FixBuffer
+from cvdsfm_ros.nodes.fixes import FixBuffer, MapPoseBuffer
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 
@@ -46,6 +48,8 @@ class CrossViewPriorNode(Node):
         self.kinds = self.vehicles.kind_of()
         self.intrinsics: Dict[str, Optional[Intrinsics]] = {}
         self.fixes = FixBuffer(self.frame, self.vehicles.names)
+        self.map_poses = MapPoseBuffer(self.vehicles.names, self.cfg.map_pose_speed_mps,
+                                       math.radians(self.cfg.map_pose_yaw_rate_deg_s))
         self.raster = None
         self.estimators: Dict[str, Any] = {}
         self._load_core()
@@ -74,8 +78,13 @@ class CrossViewPriorNode(Node):
                                     'publishing nothing')
 
     def _subscribe(self) -> None:
+        from geometry_msgs.msg import PoseWithCovarianceStamped
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image, NavSatFix
         for vehicle in self.vehicles.names:
+            if self.cfg.map_pose_topic:
+                self.create_subscription(
+                    PoseWithCovarianceStamped, vehicle_topic(vehicle, self.cfg.map_pose_topic),
+                    lambda m, v=vehicle: self.map_poses.add(v, m), POSE_QOS)
             topic = vehicle_topic(vehicle, self.vehicles.image_topic)
             if self.vehicles.compressed:
                 self.create_subscription(CompressedImage, topic + '/compressed',
@@ -134,14 +143,22 @@ class CrossViewPriorNode(Node):
                                      bytes(msg.data))
         else:
             image = decode_compressed(bytes(msg.data), msg.format)
-        gps_xy, sigma, altitude = None, None, None
-        fix = self.fixes.nearest(vehicle, stamp_to_ns(msg.header.stamp), self.cfg.fix_max_age_s,
-                                 self.cfg.fix_wait_s)
+        gps_xy, sigma, altitude, heading, heading_sigma = None, None, None, None, None
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        fix = self.fixes.nearest(vehicle, stamp_ns, self.cfg.fix_max_age_s, self.cfg.fix_wait_s)
+        coarse = None if fix is not None else self.map_poses.coarse(
+            vehicle, stamp_ns, self.cfg.map_pose_max_age_s)
         if fix is not None:
             gps_xy, sigma = fix.enu_m[:2], fix.sigma_h_m
             altitude = float(fix.enu_m[2]) if kind == 'aerial' else None
+        elif coarse is not None:  # no fix: the map's latest pose of this vehicle
+            gps_xy, sigma = coarse.enu_m[:2], coarse.sigma_h_m
+            altitude = float(coarse.enu_m[2]) if kind == 'aerial' else None
+            if np.isfinite(coarse.sigma_yaw_rad) and coarse.sigma_yaw_rad < math.pi / 2:
+                heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
         est = estimate_prior(self.estimators[kind], self._tile, image,
                              self.intrinsics.get(vehicle), kind, gps_xy, sigma,
+                             heading_rad=heading, heading_sigma_rad=heading_sigma,
                              altitude_m=altitude)
         out = CrossViewPrior()
         out.header.stamp = msg.header.stamp

@@ -1,4 +1,4 @@
-"""A per-vehicle buffer of NavSatFix messages in the map frame, shared by the nodes."""
+"""Per-vehicle buffers of coarse positions: NavSatFix in the map frame, the mapper's poses."""
 
 from __future__ import annotations
 
@@ -68,3 +68,68 @@ class FixBuffer:
         if best is None or abs(best.stamp_ns - stamp_ns) > max_age_s * 1e9:
             return None
         return best
+
+
+@dataclass(frozen=True)
+class MapPose:
+    """A vehicle's latest camera pose from the mapper, reduced to what a coarse prior needs."""
+
+    stamp_ns: int
+    enu_m: np.ndarray
+    sigma_h_m: float
+    yaw_rad: float
+    sigma_yaw_rad: float
+
+
+class MapPoseBuffer:
+    """The newest mapper pose of each vehicle: the coarse position when a fix is missing.
+
+    The uncertainty handed on grows with the time between the pose and the image:
+    ``sigma = sigma_pose + speed_mps * |dt|`` (and the same for yaw with ``yaw_rate_rad_s``),
+    so a stale pose widens the search instead of pinning it.
+    """
+
+    def __init__(self, vehicles: Iterable[str], speed_mps: float,
+                 yaw_rate_rad_s: float) -> None:
+        self.poses: Dict[str, MapPose] = {}
+        self.vehicles = set(vehicles)
+        self.speed_mps = float(speed_mps)
+        self.yaw_rate_rad_s = float(yaw_rate_rad_s)
+        self.lock = threading.Lock()
+
+    def add(self, vehicle: str, msg: Any) -> None:
+        """Store a geometry_msgs/PoseWithCovarianceStamped (camera pose in the map frame)."""
+        from cvdsfm_ros.core.rotations import matrix_from_quat
+        from cvdsfm_ros.core.types import yaw_of_rotation
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        xyz = np.array([p.x, p.y, p.z], float)
+        quat = np.array([q.w, q.x, q.y, q.z], float)
+        if vehicle not in self.vehicles or not np.isfinite(xyz).all() or \
+                not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
+            return
+        cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)
+        var_h = max(cov[0, 0], cov[1, 1])
+        var_yaw = cov[5, 5]
+        pose = MapPose(stamp_to_ns(msg.header.stamp), xyz,
+                       float(np.sqrt(var_h)) if var_h > 0 else float('inf'),
+                       yaw_of_rotation(matrix_from_quat(quat)),
+                       float(np.sqrt(var_yaw)) if var_yaw > 0 else float('inf'))
+        with self.lock:
+            old = self.poses.get(vehicle)
+            if old is None or pose.stamp_ns >= old.stamp_ns:
+                self.poses[vehicle] = pose
+
+    def coarse(self, vehicle: str, stamp_ns: int, max_age_s: float) -> Optional[MapPose]:
+        """Return the pose with its uncertainty grown to ``stamp_ns``; None if none or too old.
+
+        A pose whose covariance the mapper could not give (published as unknown) is not used.
+        """
+        with self.lock:
+            pose = self.poses.get(vehicle)
+        if pose is None or not np.isfinite(pose.sigma_h_m):
+            return None
+        dt = abs(stamp_ns - pose.stamp_ns) * 1e-9
+        if dt > max_age_s:
+            return None
+        return MapPose(stamp_ns, pose.enu_m, pose.sigma_h_m + self.speed_mps * dt,
+                       pose.yaw_rad, min(pose.sigma_yaw_rad + self.yaw_rate_rad_s * dt, np.pi))
