@@ -1,14 +1,17 @@
 """Benchmark of the cross-view estimators: real Brighton drone images and synthetic worlds.
 
-Usage: python bench/crossview.py [--real DIR] [--world DIR ...] [--gps-noise 3]
+Usage: python bench/crossview.py [--real DIR | --no-real] [--world DIR ...] [--gps-noise 3]
+                                [--json FILE]
 Prints, per image set and kind: median / p90 horizontal error (m), median yaw error (deg),
-share < 5 m, share without estimate, time per image, the GPS-only prior's errors, and the
-share of errors within the 1/2/3-sigma ellipses next to the 2-D Gaussian 39/86/99 %.
+share < 5 m, share without estimate, time per image, the GPS-only prior's errors, the
+share of errors within the 1/2/3-sigma ellipses next to the 2-D Gaussian 39/86/99 %, and the
+factor on the reported sigmas that would put the median error at the Gaussian's median.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -29,6 +32,7 @@ from cvdsfm_ros.core.types import AERIAL, GROUND, yaw_of_rotation  # noqa: E402
 
 DEFAULT_REAL = ROOT.parent / 'shared' / 'data' / 'ci_brighton_small'
 GAUSS_2D = [1 - math.exp(-k * k / 2) for k in (1, 2, 3)]
+RAYLEIGH_MEDIAN = math.sqrt(2 * math.log(2))  # median Mahalanobis distance of a 2-D Gaussian
 
 
 def _angle(a: float) -> float:
@@ -73,6 +77,10 @@ def run_set(ds, kind: str, gps_noise_m: float, seed: int, ground_cfg=None) -> Di
             rec['err'] = float(np.hypot(*d))
             rec['maha'] = float(math.sqrt(d @ np.linalg.solve(r.covariance[:2, :2], d)))
             rec['yaw_err'] = _angle(r.yaw_rad - yaw_gt) if yaw_gt is not None else float('nan')
+            rec.update(inliers=r.num_inliers, confidence=r.confidence,
+                       sigma_m=float(np.sqrt(np.trace(r.covariance[:2, :2]) / 2)),
+                       extras={k: v for k, v in r.extras.items()
+                               if isinstance(v, (int, float, str))})
         recs.append(rec)
     return {'records': recs}
 
@@ -111,7 +119,8 @@ def summarize(label: str, res: Dict) -> None:
         m = np.array([r['maha'] for r in ok])
         within = [float(np.mean(m <= k)) for k in (1, 2, 3)]
         print(f'{"":28s} within 1/2/3 sigma: ' + ' / '.join(f'{w:.0%}' for w in within)
-              + '  (2-D Gaussian ' + ' / '.join(f'{g:.0%}' for g in GAUSS_2D) + ')')
+              + '  (2-D Gaussian ' + ' / '.join(f'{g:.0%}' for g in GAUSS_2D) + ')'
+              + f'  median-fit sigma scale {np.median(m) / RAYLEIGH_MEDIAN:.2f}')
     reasons = sorted({r['reason'] for r in recs if not r['valid']})
     for why in reasons[:3]:
         print(f'{"":28s} no estimate: {why}')
@@ -121,19 +130,26 @@ def main() -> None:
     """Run the benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--real', type=Path, default=DEFAULT_REAL)
+    ap.add_argument('--no-real', action='store_true', help='skip the real drone set')
     ap.add_argument('--world', type=Path, action='append', default=[])
     ap.add_argument('--gps-noise', type=float, default=3.0, help='GPS prior noise, m')
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--json', type=Path, help='also write every per-image record here')
     args = ap.parse_args()
     cv2.setNumThreads(2)
-    if args.real and args.real.exists():
+    sets = {}
+    if not args.no_real and args.real.exists():
         ds = load_dataset(args.real)
-        summarize(f'{ds.name} aerial', run_set(ds, AERIAL, args.gps_noise, args.seed))
+        sets[f'{ds.name} aerial'] = run_set(ds, AERIAL, args.gps_noise, args.seed)
+        summarize(f'{ds.name} aerial', sets[f'{ds.name} aerial'])
     for w in args.world:
         ds = load_dataset(w)
-        summarize(f'{ds.name} aerial', run_set(ds, AERIAL, args.gps_noise, args.seed))
-        summarize(f'{ds.name} ground', run_set(ds, GROUND, args.gps_noise, args.seed,
-                                               ground_config_for(ds)))
+        for kind, cfg in ((AERIAL, None), (GROUND, ground_config_for(ds))):
+            label = f'{ds.name} {kind}'
+            sets[label] = run_set(ds, kind, args.gps_noise, args.seed, cfg)
+            summarize(label, sets[label])
+    if args.json:
+        args.json.write_text(json.dumps(sets, indent=1))
 
 
 if __name__ == '__main__':

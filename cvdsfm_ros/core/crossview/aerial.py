@@ -402,6 +402,13 @@ class AerialHomographyEstimator:
             return CrossViewEstimate.invalid('degenerate homography covariance', name, n_in,
                                              extras)
         cov = cfg.covariance_scale * cov
+        if out_fn is nadir and pose is not None:
+            # The nadir model ignores the small tilt the homography shows: its position is off
+            # by up to the vector from the ground-plane PnP centre to the principal point's
+            # ground point (altitude * tan(tilt)); that vector is added as one sigma.
+            d = np.array([x - pose[0], y - pose[1]])
+            cov[:2, :2] += np.outer(d, d)
+            extras['nadir_offset_m'] = float(np.hypot(*d))
         cov = 0.5 * (cov + cov.T) + np.diag([cfg.sigma_floor_xy_m ** 2] * 2
                                             + [cfg.sigma_floor_yaw_rad ** 2])
         if gps_xy_m is not None and cfg.gps_gate_sigmas > 0:

@@ -23,6 +23,10 @@ class MapperConfig:
     init_min_tri_angle_deg: float = _f(1.0, 'median triangulation angle of the initial pair',
                                        0.0, 30.0)
     init_max_pairs: int = _f(10, 'candidate initial pairs tried per step', 1)
+    seed_new_maps: bool = _f(True, 'geo frame: when waiting images cannot join the map, start '
+                                   'another piece from a fresh initial pair (pieces share the '
+                                   'geo frame through their priors and join when matches '
+                                   'connect them)')
     essential_max_error_px: float = _f(4.0, 'RANSAC threshold of the essential matrix', 0.1)
     # registration
     min_pnp_inliers: int = _f(15, 'PnP inliers needed to register an image', 6)
@@ -32,6 +36,9 @@ class MapperConfig:
     min_correspondences: int = _f(20, '2D-3D correspondences to try PnP', 6)
     max_prior_mahalanobis_sq: float = _f(25.0, 'reject a PnP pose whose x/y/yaw disagrees '
                                                'with the prior beyond this squared distance', 1.0)
+    trust_pnp_inliers: int = _f(100, 'a PnP pose with this many inliers registers even when '
+                                     'the prior disagrees; that prior is left out (0 = never)',
+                                0)
     retry_after_registrations: int = _f(5, 'retry a failed image after this many new '
                                            'registrations (or 20% more correspondences)', 1)
     nbv_num_candidates: int = _f(3, 'candidates per step for which PnP (and Unc) is computed',
@@ -45,6 +52,10 @@ class MapperConfig:
     # triangulation and outliers
     min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
     max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)
+    landmark_prior_sigma_m: float = _f(100.0, 'sigma of a weak prior holding each new landmark '
+                                              'where it was triangulated, so that one left with '
+                                              'degenerate views never makes the system '
+                                              'indeterminate (0 = none)', 0.0)
     max_track_len: int = _f(50, 'union-find tracks longer than this are split', 2)
     pixel_sigma_px: float = _f(1.0, 'reprojection noise sigma', 0.01)
     huber_k: float = _f(1.345, 'Huber threshold in sigmas for reprojection factors', 0.1)

@@ -100,6 +100,7 @@ class _Img:
     steps_waited: int = 0
     failed_at: int = 0  # correspondences at the last failed PnP
     failed_reg: int = 0  # registrations in the map at the last failure
+    prior_outlier: bool = False  # x/y/yaw prior overruled by a strongly supported PnP pose
 
 
 class Mapper:
@@ -124,6 +125,8 @@ class Mapper:
         self.pending_priors: Dict[Hashable, PriorObservation] = {}
         self.pending_matches: List[Tuple[Hashable, Hashable, np.ndarray]] = []
         self.initialized = False
+        self.num_pieces = 0  # initial pairs the map grew from (several in the geo frame)
+        self._init_tried: Dict[Tuple[int, int], int] = {}  # pair -> matches when it failed
         self.geo = c.use_prior_factors
         self.alignment: Optional[Tuple[float, np.ndarray, np.ndarray]] = None
         self.next_slot = 0
@@ -137,6 +140,7 @@ class Mapper:
         self._cov_cache: Dict[int, Optional[np.ndarray]] = {}
         self._cov_stale: Dict[int, None] = {}  # ordered set
         self._rebuilds_seen = 0
+        self._rebuilds_synced = 0
 
     # ------------------------------------------------------------------ inputs
     def add_image(self, o: ImageObservation) -> bool:
@@ -273,7 +277,7 @@ class Mapper:
         if p is None:
             return specs
         w = pr.prior_weight(c.alpha, img.n_map_matches)
-        if c.lambda_t > 0:
+        if c.lambda_t > 0 and not img.prior_outlier:
             cov = p.covariance / (c.lambda_t * w)
             specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
                                                        'cov': cov.tolist()}))
@@ -284,7 +288,7 @@ class Mapper:
                                      'sigmas': sig.tolist()}))
         for nb in neighbors:
             q = nb.prior
-            if q is None or nb.slot is None:
+            if q is None or nb.slot is None or img.prior_outlier or nb.prior_outlier:
                 continue
             n_ij = self.tracks.num_matches(img.idx, nb.idx)
             wij = pr.prior_weight(c.beta, n_ij)
@@ -319,25 +323,33 @@ class Mapper:
 
     def _step(self, res: StepResult) -> None:
         c = self.cfg
+        self._sync_if_rebuilt()
         if not self.initialized:
             self._try_initialize(res)
         if self.initialized:
-            for _ in range(c.max_registrations_per_step):
-                if not self._register_next(res):
-                    break
+            self._register_all(res)
+            if self.geo and c.seed_new_maps and self._try_initialize(res):
+                self._register_all(res)
         self._place_prior_only(res)
         idle = not (res.registered or res.prior_only)
         if not idle:
             self.graph.iterate(c.extra_updates)
         else:  # idle time: relinearize the held variables, refresh the marginals
             self.graph.settle(c.post_updates + 1)
+        self._sync_if_rebuilt()
         self._expire_covariances(idle)
         if c.batch_every_n_images and res.registered and \
                 self.num_registrations // c.batch_every_n_images != \
                 (self.num_registrations - len(res.registered)) // c.batch_every_n_images:
             self.graph.batch_refine(c.batch_max_iterations)
+            self._sync_if_rebuilt()
         if not self.geo:
             self._update_alignment()
+
+    def _register_all(self, res: StepResult) -> None:
+        for _ in range(self.cfg.max_registrations_per_step - len(res.registered)):
+            if not self._register_next(res):
+                break
 
     def _mark_stale_covariances(self) -> None:
         """Mark the marginals of poses that factors touched as stale (drop all on a rebuild)."""
@@ -374,7 +386,8 @@ class Mapper:
         out = []
         for (a, b), m in self.tracks.pairs.items():
             ia, ib = self.by_idx[a], self.by_idx[b]
-            if len(m) < c.init_min_inliers or REGISTERED in (ia.state, ib.state):
+            if len(m) < c.init_min_inliers or REGISTERED in (ia.state, ib.state) or \
+                    len(m) <= self._init_tried.get((a, b), -1):
                 continue
             if self.geo:
                 if ia.prior is None or ib.prior is None:
@@ -389,10 +402,26 @@ class Mapper:
         out.sort(key=lambda x: (-x[0], x[1].idx, x[2].idx))
         return out[:c.init_max_pairs]
 
-    def _try_initialize(self, res: StepResult) -> None:
+    def _try_initialize(self, res: StepResult) -> bool:
+        """Start the map (or, in the geo frame, another piece of it) from the best pair.
+
+        A pair that failed is tried again only once it has more matches.
+        """
         c = self.cfg
+        reg = {i.idx: i for i in self._registered()} if self.initialized else {}
         for _, ia, ib in self._init_candidates():
+            if REGISTERED in (ia.state, ib.state):  # joined by an earlier pair of this call
+                continue
+            # another piece only from images the map cannot take (too few 2D-3D matches)
+            # and with a height reference (a ground camera or a GPS altitude): a drone-only
+            # piece without one could sit anywhere in z
+            if reg and (any(len(self._correspondences(i, reg)[0]) >= c.min_correspondences
+                            for i in (ia, ib)) or
+                        not any(i.obs.kind != AERIAL or i.prior.gps_enu_m is not None
+                                for i in (ia, ib))):
+                continue
             m = self.tracks.matches(ia.idx, ib.idx)
+            self._init_tried[(ia.idx, ib.idx)] = len(m)
             uva, uvb = ia.obs.keypoints[m[:, 0]], ib.obs.keypoints[m[:, 1]]
             cama = pc.camera(ia.cam_id, self._K(ia), ia.obs.width_px, ia.obs.height_px)
             camb = pc.camera(ib.cam_id, self._K(ib), ib.obs.width_px, ib.obs.height_px)
@@ -401,8 +430,22 @@ class Mapper:
                 continue
             T_b_a, inl = rel
             T_map_a, T_map_b = self._place_pair(ia, ib, T_b_a)
+            if self.geo and not self._seed_agrees(ib, T_map_b):
+                continue
             if self._init_with(ia, ib, T_map_a, T_map_b, m[inl], res):
-                return
+                return True
+        return False
+
+    def _seed_agrees(self, img: _Img, T: np.ndarray) -> bool:  # noqa: N803
+        """Whether the second pose of an initial pair agrees with that image's own prior."""
+        p = img.prior
+        e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
+        d2 = float(e @ np.linalg.solve(p.covariance, e))
+        if d2 <= self.cfg.max_prior_mahalanobis_sq:
+            return True
+        LOG.info('initial pair with %s: pose disagrees with its prior (d^2 = %.1f)',
+                 img.obs.image_id, d2)
+        return False
 
     def _place_pair(self, ia: _Img, ib: _Img, T_b_a: np.ndarray):  # noqa: N803
         """Poses of the initial pair: geo frame from both priors, else a local frame."""
@@ -458,7 +501,7 @@ class Mapper:
         ka, kb = self._new_slot(ia), self._new_slot(ib)
         specs, vals = [], {ka: ga.pose3(T_map_a), kb: ga.pose3(T_map_b)}
         for qa, qb, X in pts:
-            lm = self._new_landmark(vals, X)
+            lm = self._new_landmark(vals, X, specs)
             specs += self._observe(lm, ia, qa, ka) + self._observe(lm, ib, qb, kb)
         ia.n_map_matches = ib.n_map_matches = len(pts)
         if self.geo:
@@ -485,16 +528,22 @@ class Mapper:
             res.registered.append(img.obs.image_id)
         self.num_registrations += 2
         self.initialized = True
+        self.num_pieces += 1
         LOG.info('initialized from %s-%s with %d landmarks (%s frame)', ia.obs.image_id,
                  ib.obs.image_id, len(pts), 'geo' if self.geo else 'local')
         return True
 
     # ------------------------------------------------------------------ landmarks
-    def _new_landmark(self, vals: dict, X: np.ndarray) -> int:
+    def _new_landmark(self, vals: dict, X: np.ndarray, specs: List[FactorSpec]) -> int:
+        """Create a landmark at X with a very weak prior there (see landmark_prior_sigma_m)."""
         lm = self.next_lm
         self.next_lm += 1
         self._lm_table[lm] = {}
         vals[ga.landmark_key(lm)] = np.asarray(X, dtype=float)
+        if self.cfg.landmark_prior_sigma_m > 0:
+            specs.append(FactorSpec('point_prior', (ga.landmark_key(lm),),
+                                    {'xyz': np.asarray(X, float).tolist(),
+                                     'sigma': self.cfg.landmark_prior_sigma_m}))
         return lm
 
     def _observe(self, lm: int, img: _Img, kp: int, pkey: int) -> List[FactorSpec]:
@@ -528,11 +577,9 @@ class Mapper:
 
     def _commit(self, specs: List[FactorSpec], vals: dict, remove=(), post: bool = True) -> bool:
         """Send factors to iSAM2 and undo the bookkeeping of the ones it dropped."""
-        rebuilds = self.graph.num_rebuilds
         ids = self.graph.update(specs, vals, remove, post)
         dropped = [s for s, i in zip(specs, ids) if i is None]
-        if self.graph.num_rebuilds != rebuilds:
-            self._sync_with_graph()
+        self._sync_if_rebuilt()
         if not dropped:
             return True
         for s in dropped:
@@ -544,6 +591,12 @@ class Mapper:
                 self._unobserve(lm, i)
             del self._lm_table[lm]
         return False
+
+    def _sync_if_rebuilt(self) -> None:
+        """Catch up with a rebuild (any graph call may have done one after a GTSAM error)."""
+        if self.graph.num_rebuilds != self._rebuilds_synced:
+            self._rebuilds_synced = self.graph.num_rebuilds
+            self._sync_with_graph()
 
     def _sync_with_graph(self) -> None:
         """After a rebuild dropped variables: forget images and landmarks that are gone."""
@@ -611,7 +664,7 @@ class Mapper:
                 img.failed_at, img.failed_reg = len(q), self.num_registrations
                 continue
             T, inl, unc = r
-            if not self._prior_agrees(img, T, res):
+            if not self._prior_agrees(img, T, int(inl.sum()), res):
                 img.failed_at, img.failed_reg = len(q), self.num_registrations
                 continue
             score = float(self._weights(lm[inl]).sum()) - c.nbv_lambda * unc
@@ -640,13 +693,24 @@ class Mapper:
         unc = float(np.trace(cov[3:, 3:])) if cov is not None else 1.0 / n
         return T, inl, unc
 
-    def _prior_agrees(self, img: _Img, T: np.ndarray, res: StepResult) -> bool:  # noqa: N803
+    def _prior_agrees(self, img: _Img, T: np.ndarray, n_inliers: int,  # noqa: N803
+                      res: StepResult) -> bool:
+        """Gate a PnP pose by the image's prior; a strongly supported pose overrules it.
+
+        With ``trust_pnp_inliers`` inliers or more the image registers and its x/y/yaw prior
+        (then the outlier) is left out; with fewer the registration is rejected.
+        """
         p = img.prior
         if p is None or not self.geo:
             return True
         e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
         d2 = float(e @ np.linalg.solve(p.covariance, e))
         if d2 <= self.cfg.max_prior_mahalanobis_sq:
+            return True
+        if self.cfg.trust_pnp_inliers and n_inliers >= self.cfg.trust_pnp_inliers:
+            LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
+                     'prior left out', img.obs.image_id, n_inliers, d2)
+            img.prior_outlier = True
             return True
         LOG.info('image %s: PnP pose disagrees with the prior (d^2 = %.1f); rejected',
                  img.obs.image_id, d2)
@@ -742,7 +806,7 @@ class Mapper:
             X = self._check_point(Ps, uv, centers, c.min_tri_angle_deg)
             if X is None:
                 continue
-            lm = self._new_landmark(vals, X)
+            lm = self._new_landmark(vals, X, specs)
             for i in ids:
                 specs += self._observe(lm, self.by_idx[i], free[i], key_of(i))
         return specs
@@ -983,7 +1047,7 @@ class Mapper:
                 'waiting': states.count(WAITING), 'landmarks': len(self._lm_table),
                 'mean_reprojection_px': self.mean_reprojection_px(),
                 'last_update_s': self.last_update_s, 'state': state,
-                'gtsam_failures': self.graph.num_failures}
+                'gtsam_failures': self.graph.num_failures, 'pieces': self.num_pieces}
 
     def save(self, directory) -> None:
         """Save as a COLMAP model plus what rebuilds the graph (see persistence)."""
