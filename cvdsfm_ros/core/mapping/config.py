@@ -102,7 +102,8 @@ class MapperConfig:
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')
     covariance_refresh_per_step: int = _f(2, 'cached marginals recomputed per step besides '
                                              'new poses: stale ones (touched by new factors) '
-                                             'first, then the oldest; idle steps refresh all',
-                                          0)
+                                             'first, then the oldest', 0)
+    covariance_refresh_idle: int = _f(20, 'cached marginals recomputed per idle step (one '
+                                          'that added nothing)', 0)
     max_rebuilds_per_step: int = _f(3, 'iSAM2 rebuilds after exceptions per update', 1)
     seed: int = _f(0, 'RANSAC seed (deterministic runs)')

@@ -364,13 +364,17 @@ class Mapper:
         g.touched.clear()
 
     def _expire_covariances(self, idle: bool) -> None:
-        """Per step: drop a few stale (then old) marginals; all of them when idle."""
+        """Per step: drop a few stale (then old) marginals, more when idle (bounded work).
+
+        A dropped marginal is recomputed when its pose is next asked for; an idle step
+        (which relinearized everything held) marks every cached marginal stale.
+        """
         self._mark_stale_covariances()
-        if idle or self.cfg.extra_updates:
-            self._cov_cache.clear()
-            self._cov_stale.clear()
-            return
-        for _ in range(self.cfg.covariance_refresh_per_step):
+        c = self.cfg
+        if idle:
+            for k in self._cov_cache:
+                self._cov_stale[k] = None
+        for _ in range(c.covariance_refresh_idle if idle else c.covariance_refresh_per_step):
             if self._cov_stale:
                 k = next(iter(self._cov_stale))
                 del self._cov_stale[k]
