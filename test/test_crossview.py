@@ -170,6 +170,22 @@ def test_ground_recovers_synthetic_pose(raster):
     assert err < 3 * math.sqrt(r.covariance[0, 0] + r.covariance[1, 1])
 
 
+def test_ground_pitch_argument_overrides_the_config(raster):
+    """A 30 deg pitch: wrong in the config, right when passed as pitch_rad (from gravity)."""
+    hi = raster.crop((5.0, -5.0), (400, 400), m_per_px=0.25)
+    x, y, yaw = 5.0, -5.0, math.radians(30.0)
+    img = render_ground(hi, x, y, yaw, 2.0, math.radians(30.0), GROUND_K)
+    tile = raster.crop((5.0, -5.0), (200, 200), m_per_px=0.5)
+    est = get_estimator('ground_bev_correlation', GROUND_CFG)  # config says 15 deg
+    kw = dict(gps_xy_m=(8.0, -3.0), gps_sigma_m=4.0, heading_rad=yaw + math.radians(8.0),
+              heading_sigma_rad=math.radians(10))
+    right = est.estimate(img, GROUND_K, tile, 'ground', pitch_rad=math.radians(30.0), **kw)
+    wrong = est.estimate(img, GROUND_K, tile, 'ground', **kw)
+    assert right.valid, right.reason
+    assert math.hypot(right.x_m - x, right.y_m - y) < 1.0
+    assert right.extras['peak_ncc'] > wrong.extras['peak_ncc'] + 0.05
+
+
 @pytest.mark.parametrize('case', ['noise', 'wrong_place'])
 def test_ground_unrelated_content_is_no_estimate(raster, case):
     """Check: ground unrelated content is no estimate."""

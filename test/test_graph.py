@@ -157,6 +157,14 @@ def test_map_pose_buffer_grows_uncertainty_with_age():
     assert c.sigma_h_m == pytest.approx(0.5 + 5.0 * 2.0)
     assert c.yaw_rad == pytest.approx(yaw_of_rotation(T[:3, :3]), abs=1e-9)
     assert c.sigma_yaw_rad == pytest.approx(0.02 + 0.1 * 2.0)
+    assert c.pitch_rad == pytest.approx(0.0, abs=1e-9)  # a level camera
+    assert buf.pitch('ground0') == pytest.approx(0.0, abs=1e-9)
+    down = T.copy()
+    a = -0.2  # about the camera x axis (right): the optical axis turns towards y (down)
+    down[:3, :3] = T[:3, :3] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)],
+                                         [0, np.sin(a), np.cos(a)]])
+    buf.add('ground0', _pose_msg(down, 0.5, 0.02, Time(sec=10, nanosec=1)))
+    assert buf.pitch('ground0') == pytest.approx(0.2, abs=1e-9)
     assert buf.coarse('ground0', 16 * 10 ** 9, max_age_s=5.0) is None
     assert buf.coarse('other', 10 * 10 ** 9, max_age_s=5.0) is None
     unknown = _pose_msg(T, 0.5, 0.02, Time(sec=11))

@@ -100,7 +100,8 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
                    gps_xy_m: Optional[np.ndarray], gps_sigma_m: Optional[float],
                    heading_rad: Optional[float] = None,
                    heading_sigma_rad: Optional[float] = None,
-                   altitude_m: Optional[float] = None) -> Any:
+                   altitude_m: Optional[float] = None,
+                   pitch_rad: Optional[float] = None) -> Any:
     """Run a cross-view estimator on one image; ``get_tile(centre_xy, sigma)`` cuts the crop.
 
     A ground view carries too little of the scene for a search over a whole raster, so a
@@ -115,7 +116,8 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
     intr = intrinsics or Intrinsics.default_for(w, h)
     return estimator.estimate(image, intr, tile, kind, gps_xy_m=gps_xy_m,
                               gps_sigma_m=gps_sigma_m, heading_rad=heading_rad,
-                              heading_sigma_rad=heading_sigma_rad, altitude_m=altitude_m)
+                              heading_sigma_rad=heading_sigma_rad, altitude_m=altitude_m,
+                              pitch_rad=pitch_rad)
 
 
 def prior_observation(image_id: str, estimate: Any) -> Optional[Any]:

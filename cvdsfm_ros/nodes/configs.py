@@ -97,6 +97,8 @@ class CrossViewNodeConfig:
                                    'mapper pose', min=0.0, max=500.0)
     map_pose_yaw_rate_deg_s: float = _f(20.0, 'yaw uncertainty growth per second since the '
                                         'mapper pose', min=0.0, max=720.0)
+    pitch_from_map: bool = _f(True, 'ground camera pitch from the mapper pose (gravity as the map '
+                              'sees it) instead of crossview.ground.pitch_deg, once there is one')
     queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
                          min=1, max=1000)
     aerial_estimator: str = _f('aerial_homography', 'estimator for drone images',

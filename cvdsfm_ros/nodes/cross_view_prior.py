@@ -156,10 +156,11 @@ class CrossViewPriorNode(Node):
             altitude = float(coarse.enu_m[2]) if kind == 'aerial' else None
             if np.isfinite(coarse.sigma_yaw_rad) and coarse.sigma_yaw_rad < math.pi / 2:
                 heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
+        pitch = self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None
         est = estimate_prior(self.estimators[kind], self._tile, image,
                              self.intrinsics.get(vehicle), kind, gps_xy, sigma,
                              heading_rad=heading, heading_sigma_rad=heading_sigma,
-                             altitude_m=altitude)
+                             altitude_m=altitude, pitch_rad=pitch)
         out = CrossViewPrior()
         out.header.stamp = msg.header.stamp
         out.header.frame_id = self.datum.map_frame

@@ -79,6 +79,7 @@ class MapPose:
     sigma_h_m: float
     yaw_rad: float
     sigma_yaw_rad: float
+    pitch_rad: float  # optical axis below the horizon (gravity as the map sees it)
 
 
 class MapPoseBuffer:
@@ -110,10 +111,12 @@ class MapPoseBuffer:
         cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)
         var_h = max(cov[0, 0], cov[1, 1])
         var_yaw = cov[5, 5]
+        R = matrix_from_quat(quat)  # noqa: N806
         pose = MapPose(stamp_to_ns(msg.header.stamp), xyz,
                        float(np.sqrt(var_h)) if var_h > 0 else float('inf'),
-                       yaw_of_rotation(matrix_from_quat(quat)),
-                       float(np.sqrt(var_yaw)) if var_yaw > 0 else float('inf'))
+                       yaw_of_rotation(R),
+                       float(np.sqrt(var_yaw)) if var_yaw > 0 else float('inf'),
+                       float(np.arcsin(np.clip(-R[2, 2], -1.0, 1.0))))
         with self.lock:
             old = self.poses.get(vehicle)
             if old is None or pose.stamp_ns >= old.stamp_ns:
@@ -132,4 +135,11 @@ class MapPoseBuffer:
         if dt > max_age_s:
             return None
         return MapPose(stamp_ns, pose.enu_m, pose.sigma_h_m + self.speed_mps * dt,
-                       pose.yaw_rad, min(pose.sigma_yaw_rad + self.yaw_rate_rad_s * dt, np.pi))
+                       pose.yaw_rad, min(pose.sigma_yaw_rad + self.yaw_rate_rad_s * dt, np.pi),
+                       pose.pitch_rad)
+
+    def pitch(self, vehicle: str) -> Optional[float]:
+        """Return the camera pitch of the vehicle's newest pose (a mount changes slowly)."""
+        with self.lock:
+            pose = self.poses.get(vehicle)
+        return None if pose is None else pose.pitch_rad

@@ -267,8 +267,12 @@ class AerialHomographyEstimator:
                  kind: str = 'aerial', gps_xy_m=None, gps_sigma_m: Optional[float] = None,
                  heading_rad: Optional[float] = None,
                  heading_sigma_rad: Optional[float] = None,
-                 altitude_m: Optional[float] = None) -> CrossViewEstimate:
-        """Register a drone image against the tile; see :class:`CrossViewEstimate`."""
+                 altitude_m: Optional[float] = None,
+                 pitch_rad: Optional[float] = None) -> CrossViewEstimate:
+        """Register a drone image against the tile; see :class:`CrossViewEstimate`.
+
+        ``pitch_rad`` is not used: the tilt comes from the homography.
+        """
         cfg = self.config
         name = f'{NAME}/{self.backend}'
         if image is None or image.ndim != 3 or image.shape[2] != 3:

@@ -118,15 +118,20 @@ class GroundBevEstimator:
                  kind: str = 'ground', gps_xy_m=None, gps_sigma_m: Optional[float] = None,
                  heading_rad: Optional[float] = None,
                  heading_sigma_rad: Optional[float] = None,
-                 altitude_m: Optional[float] = None) -> CrossViewEstimate:
-        """Register a ground image against the tile; ``altitude_m`` = camera height."""
+                 altitude_m: Optional[float] = None,
+                 pitch_rad: Optional[float] = None) -> CrossViewEstimate:
+        """Register a ground image against the tile.
+
+        ``altitude_m``: camera height above the ground; ``pitch_rad``: pitch below the horizon
+        (from gravity or the map); each falls back to the config when not given.
+        """
         cfg = self.config
         if image is None or image.ndim != 3 or image.shape[2] != 3:
             raise CrossViewError('image must be HxWx3 RGB uint8')
         h_img, w_img = image.shape[:2]
         intr = intrinsics or Intrinsics.default_for(w_img, h_img)
         cam_h = float(altitude_m) if altitude_m else cfg.camera_height_m
-        pitch = math.radians(cfg.pitch_deg)
+        pitch = float(pitch_rad) if pitch_rad is not None else math.radians(cfg.pitch_deg)
         s = tile.m_per_px
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         tile_gray = cv2.cvtColor(tile.image, cv2.COLOR_RGB2GRAY)
