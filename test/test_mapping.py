@@ -442,12 +442,20 @@ def test_disconnected_streams_grow_separate_pieces_in_the_geo_frame():
 
 
 def test_strong_pnp_overrules_a_wrong_prior():
-    """A prior 15 m off with a 1 m sigma: many PnP inliers register the image anyway."""
+    """A prior 15 m off with a 1 m sigma: PnP with many inliers and the GPS overrule it.
+
+    Without GPS (or with the rule off) the registration is rejected as before; PnP alone must
+    not overrule priors, or a map that is itself off would shed its anchors.
+    """
     prob = make_problem(n_ground=20, n_aerial=6, n_points=4000, seed=7)
     k = 12
     p = prob.priors[k]
     p.x_m += 15.0
-    for trust, want_registered in ((100, True), (0, False)):
+    gps = prob.T_gt[k][:3, 3] + np.array([0.5, -0.3, 0.2])
+    for trust, with_gps, want_registered in ((100, True, True), (0, True, False),
+                                             (100, False, False)):
+        p.gps_enu_m = gps if with_gps else None
+        p.gps_sigma_m = np.full(3, 1.5) if with_gps else None
         m = Mapper(MapperConfig(trust_pnp_inliers=trust))
         feed(m, prob)
         r = m.poses(with_covariance=False)[k]

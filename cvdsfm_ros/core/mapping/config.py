@@ -36,9 +36,9 @@ class MapperConfig:
     min_correspondences: int = _f(20, '2D-3D correspondences to try PnP', 6)
     max_prior_mahalanobis_sq: float = _f(25.0, 'reject a PnP pose whose x/y/yaw disagrees '
                                                'with the prior beyond this squared distance', 1.0)
-    trust_pnp_inliers: int = _f(100, 'a PnP pose with this many inliers registers even when '
-                                     'the prior disagrees; that prior is left out (0 = never)',
-                                0)
+    trust_pnp_inliers: int = _f(100, 'a PnP pose with this many inliers that agrees with the '
+                                     'image GPS registers even when the cross-view prior '
+                                     'disagrees; that prior is left out (0 = never)', 0)
     retry_after_registrations: int = _f(5, 'retry a failed image after this many new '
                                            'registrations (or 20% more correspondences)', 1)
     nbv_num_candidates: int = _f(3, 'candidates per step for which PnP (and Unc) is computed',

@@ -699,10 +699,12 @@ class Mapper:
 
     def _prior_agrees(self, img: _Img, T: np.ndarray, n_inliers: int,  # noqa: N803
                       res: StepResult) -> bool:
-        """Gate a PnP pose by the image's prior; a strongly supported pose overrules it.
+        """Gate a PnP pose by the image's prior; PnP and GPS together overrule it.
 
-        With ``trust_pnp_inliers`` inliers or more the image registers and its x/y/yaw prior
-        (then the outlier) is left out; with fewer the registration is rejected.
+        A pose with ``trust_pnp_inliers`` inliers or more that agrees with the image's GPS
+        registers, and its x/y/yaw prior (then the outlier) is left out; otherwise the
+        registration is rejected. (PnP alone does not overrule: where the map itself is off,
+        every prior would disagree and the map would lose its anchor.)
         """
         p = img.prior
         if p is None or not self.geo:
@@ -711,7 +713,8 @@ class Mapper:
         d2 = float(e @ np.linalg.solve(p.covariance, e))
         if d2 <= self.cfg.max_prior_mahalanobis_sq:
             return True
-        if self.cfg.trust_pnp_inliers and n_inliers >= self.cfg.trust_pnp_inliers:
+        if self.cfg.trust_pnp_inliers and n_inliers >= self.cfg.trust_pnp_inliers and \
+                self._gps_agrees(p, T):
             LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
                      'prior left out', img.obs.image_id, n_inliers, d2)
             img.prior_outlier = True
@@ -721,6 +724,14 @@ class Mapper:
         self.num_rejected += 1
         res.rejected.append(img.obs.image_id)
         return False
+
+    def _gps_agrees(self, p: PriorObservation, T: np.ndarray) -> bool:  # noqa: N803
+        """Whether a camera position lies within the gate of the prior's GPS (if it has one)."""
+        if p.gps_enu_m is None or p.gps_sigma_m is None:
+            return False
+        sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))[:2]
+        d = (T[:2, 3] - np.asarray(p.gps_enu_m, float)[:2]) / sig
+        return float(d @ d) <= self.cfg.max_prior_mahalanobis_sq
 
     def _register(self, img: _Img, T: np.ndarray, q: np.ndarray, lm: np.ndarray,  # noqa
                   reg: Dict[int, _Img], res: StepResult) -> bool:
