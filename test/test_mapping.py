@@ -465,3 +465,28 @@ def test_strong_pnp_overrules_a_wrong_prior():
             assert np.linalg.norm(r.T_map_cam[:2, 3] - prob.T_gt[k][:2, 3]) < 1.0
         else:
             assert m.status()['rejected'] >= 1
+
+
+def test_duplicate_landmarks_merge_where_pieces_meet():
+    """Even and odd ground images build two overlapping pieces; bridging images merge them."""
+    prob = make_problem(n_ground=30, n_aerial=0, n_points=3000, seed=8)
+    n = len(prob.images)
+    bridge = set(range(n - 6, n))
+
+    def keep(a, b):
+        return max(a, b) in bridge or (a % 2) == (b % 2)
+
+    prob.matches[:] = [mt for mt in prob.matches if keep(mt[0], mt[1])]
+    out, err = {}, {}
+    for merge in (False, True):
+        m = Mapper(MapperConfig(merge_landmarks=merge))
+        feed(m, prob)
+        st = m.status()
+        out[merge] = st
+        err[merge] = np.mean(list(position_errors(m, prob).values()))
+        assert st['pieces'] >= 2 and st['registered'] >= 0.9 * n
+        assert st['mean_reprojection_px'] < 1.0
+    assert out[False]['merged_landmarks'] == 0
+    assert out[True]['merged_landmarks'] > 20
+    assert out[True]['landmarks'] < out[False]['landmarks'] - 20
+    assert err[True] < err[False] < 1.0  # measured 0.44 m merged, 0.61 m not

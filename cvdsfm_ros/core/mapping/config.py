@@ -56,6 +56,8 @@ class MapperConfig:
                                               'where it was triangulated, so that one left with '
                                               'degenerate views never makes the system '
                                               'indeterminate (0 = none)', 0.0)
+    merge_landmarks: bool = _f(True, 'merge landmarks that new matches show to be one point '
+                                     '(where map pieces meet)')
     max_track_len: int = _f(50, 'union-find tracks longer than this are split', 2)
     pixel_sigma_px: float = _f(1.0, 'reprojection noise sigma', 0.01)
     huber_k: float = _f(1.345, 'Huber threshold in sigmas for reprojection factors', 0.1)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Dict, Hashable, List, Optional, Tuple
+from typing import Dict, Hashable, List, Optional, Set, Tuple
 
 import numpy as np
 
@@ -132,6 +132,7 @@ class Mapper:
         self.next_slot = 0
         self.next_lm = 0
         self.num_rejected = 0
+        self.num_merged = 0  # duplicate landmarks merged into another
         self.num_registrations = 0
         self.last_update_s = 0.0
         self._reported: Dict[Hashable, np.ndarray] = {}
@@ -763,7 +764,68 @@ class Mapper:
         self.num_registrations += 1
         res.registered.append(img.obs.image_id)
         self._filter_landmarks(key)
+        if self.cfg.merge_landmarks:
+            self._merge_duplicates(img, reg)
         return True
+
+    def _merge_duplicates(self, img: _Img, reg: Dict[int, _Img]) -> None:
+        """Merge landmarks that img's matches show to be one point (e.g. where pieces meet).
+
+        A match between a keypoint of img on landmark A and a neighbour's keypoint on landmark
+        B != A proposes A = B; B's observations move to A when each of them reprojects within
+        ``max_reproj_px`` at A's position. B is retired like a landmark left with one view.
+        """
+        c = self.cfg
+        table = self.tracks.feat_lm
+        votes: Dict[Tuple[int, int], int] = {}
+        for other in self.tracks.neighbors.get(img.idx, {}):
+            if other not in reg or other == img.idx:
+                continue
+            m = self.tracks.matches(img.idx, other)
+            la, lb = table[img.idx][m[:, 0]], table[other][m[:, 1]]
+            for a, b in zip(la[(la >= 0) & (lb >= 0) & (la != lb)],
+                            lb[(la >= 0) & (lb >= 0) & (la != lb)]):
+                pair = (int(min(a, b)), int(max(a, b)))
+                votes[pair] = votes.get(pair, 0) + 1
+        add: List[FactorSpec] = []
+        remove: List[int] = []
+        gone: Set[int] = set()
+        for a, b in sorted(votes):
+            if a in gone or b in gone or a not in self._lm_table or b not in self._lm_table:
+                continue
+            keep, drop = (a, b) if len(self._lm_table[a]) >= len(self._lm_table[b]) else (b, a)
+            kkey, dkey = ga.landmark_key(keep), ga.landmark_key(drop)
+            if not (self.graph.has(kkey) and self.graph.has(dkey)):
+                continue
+            X = self.graph.point(kkey)
+            moves = [(i, kp) for i, kp in self._lm_table[drop].items()
+                     if i not in self._lm_table[keep]]
+            ok = True
+            for i, kp in moves:
+                o = self.by_idx[i]
+                if o.slot is None or not self.graph.has(self._pose_key(o)):
+                    ok = False
+                    break
+                p, z = project(projection_matrix(self._K(o), self._current_T(o)), X[None])
+                if not (z[0] > 0 and np.linalg.norm(p[0] - o.obs.keypoints[kp]) <=
+                        c.max_reproj_px):
+                    ok = False
+                    break
+            if not ok:
+                continue
+            remove += self.graph.specs_of(dkey)
+            for i in list(self._lm_table[drop]):
+                self._unobserve(drop, i)
+            for i, kp in moves:
+                o = self.by_idx[i]
+                add += self._observe(keep, o, kp, self._pose_key(o))
+            add.append(FactorSpec('point_prior', (dkey,),
+                                  {'xyz': self.graph.point(dkey).tolist(), 'sigma': 1e3}))
+            del self._lm_table[drop]
+            gone.add(drop)
+        if gone:
+            self.num_merged += len(gone)
+            self._commit(add, {}, sorted(set(remove)), post=False)
 
     def _triangulate_new(self, img: _Img, T: np.ndarray, reg: Dict[int, _Img],  # noqa: N803
                          vals: dict) -> List[FactorSpec]:
@@ -1062,7 +1124,8 @@ class Mapper:
                 'waiting': states.count(WAITING), 'landmarks': len(self._lm_table),
                 'mean_reprojection_px': self.mean_reprojection_px(),
                 'last_update_s': self.last_update_s, 'state': state,
-                'gtsam_failures': self.graph.num_failures, 'pieces': self.num_pieces}
+                'gtsam_failures': self.graph.num_failures, 'pieces': self.num_pieces,
+                'merged_landmarks': self.num_merged}
 
     def save(self, directory) -> None:
         """Save as a COLMAP model plus what rebuilds the graph (see persistence)."""
