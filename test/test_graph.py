@@ -1,5 +1,6 @@
 """The node graph on the tiny synthetic world: services, topics, and offline = online."""
 
+import contextlib
 import json
 import subprocess
 import time
@@ -11,6 +12,22 @@ import pytest
 from conftest import REPO, child_env
 
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is a required dependency')
+
+
+@contextlib.contextmanager
+def running_node(module, *ros_args):
+    """Run a node in a subprocess and rclpy here; the dict yielded gets the node's log 'out'."""
+    proc = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *ros_args], cwd=REPO,
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    rclpy.init()
+    log = {'proc': proc}
+    try:
+        yield log
+    finally:
+        rclpy.try_shutdown()
+        proc.terminate()
+        log['out'] = proc.communicate(timeout=20)[0]
 
 
 @pytest.fixture(scope='module')
@@ -31,11 +48,7 @@ def test_tile_server_answers_requests_and_refuses_off_raster(tiny_world, tmp_pat
     d = meta['datum']
     params = ['-p', f'raster_path:={tiny_world / "satellite.tif"}',
               '-p', f'datum.lat_deg:={d["lat_deg"]}', '-p', f'datum.lon_deg:={d["lon_deg"]}']
-    proc = subprocess.Popen([sys.executable, '-m', 'cvdsfm_ros.nodes.tile_server', '--ros-args',
-                             *params], cwd=REPO, env=child_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    rclpy.init()
-    try:
+    with running_node('cvdsfm_ros.nodes.tile_server', *params) as log:
         from cvdsfm_ros.nodes.conversions import tile_from_msg
         from cvdsfm_ros.srv import GetTile
         node = rclpy.create_node('tile_client_test')
@@ -58,10 +71,7 @@ def test_tile_server_answers_requests_and_refuses_off_raster(tiny_world, tmp_pat
         far = call(center_x_m=1e6, center_y_m=0.0, width_px=64, height_px=64)
         assert not far.success and far.message
         node.destroy_node()
-    finally:
-        rclpy.try_shutdown()
-        proc.terminate()
-        out = proc.communicate(timeout=20)[0]
+    out = log['out']
     assert 'Traceback' not in out, out
 
 
@@ -77,14 +87,9 @@ def test_feature_matcher_survives_a_corrupt_image(tiny_world):
     from cvdsfm_ros.msg import FrontendStatus, ImageFeatures, ImageMatches
     from cvdsfm_ros.nodes.common import RELIABLE_QOS
     from cvdsfm_ros.nodes.conversions import image_to_msg
-    proc = subprocess.Popen([sys.executable, '-m', 'cvdsfm_ros.nodes.feature_matcher',
-                             '--ros-args', '-p', 'preset:=sift+nn', '-p',
-                             'vehicles.names:=[ground0]', '-p', 'vehicles.kinds:=[ground]',
-                             '-p', 'status_period_s:=0.2'],
-                            cwd=REPO, env=child_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    rclpy.init()
-    try:
+    with running_node('cvdsfm_ros.nodes.feature_matcher', '-p', 'preset:=sift+nn',
+                      '-p', 'vehicles.names:=[ground0]', '-p', 'vehicles.kinds:=[ground]',
+                      '-p', 'status_period_s:=0.2') as log:
         node = rclpy.create_node('feature_matcher_test')
         got = {'features': [], 'matches': [], 'status': []}
         node.create_subscription(ImageFeatures, 'features',
@@ -118,12 +123,9 @@ def test_feature_matcher_survives_a_corrupt_image(tiny_world):
         assert f.extractor == 'sift+nn' and f.image_width == 320 and len(f.keypoints) > 20
         assert got['matches'] and got['matches'][0].num_inliers > 0
         assert got['status'][-1].frames_rejected >= 1
-        assert proc.poll() is None, 'the node died'
+        assert log['proc'].poll() is None, 'the node died'
         node.destroy_node()
-    finally:
-        rclpy.try_shutdown()
-        proc.terminate()
-        out = proc.communicate(timeout=20)[0]
+    out = log['out']
     assert 'dropped image ground0/1000000000' in out, out[-2000:]
 
 
@@ -193,17 +195,14 @@ def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
     d = json.loads((tiny_world / 'world.json').read_text())['datum']
     ground = next(f for f in ds.frames if f.kind == 'ground')
     drone = next(f for f in ds.frames if f.kind == 'aerial')
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'cvdsfm_ros.nodes.cross_view_prior', '--ros-args',
-         '-p', f'raster_path:={tiny_world / "satellite.tif"}',
-         '-p', f'datum.lat_deg:={d["lat_deg"]}', '-p', f'datum.lon_deg:={d["lon_deg"]}',
-         '-p', f'datum.alt_m:={d.get("alt_m", 0.0)}',
-         '-p', f'vehicles.names:=[{ground.vehicle},{drone.vehicle}]',
-         '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'fix_wait_s:=0.0',
-         '-p', 'map_pose_speed_mps:=0.0'],
-        cwd=REPO, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    rclpy.init()
-    try:
+    with running_node('cvdsfm_ros.nodes.cross_view_prior',
+                      '-p', f'raster_path:={tiny_world / "satellite.tif"}',
+                      '-p', f'datum.lat_deg:={d["lat_deg"]}',
+                      '-p', f'datum.lon_deg:={d["lon_deg"]}',
+                      '-p', f'datum.alt_m:={d.get("alt_m", 0.0)}',
+                      '-p', f'vehicles.names:=[{ground.vehicle},{drone.vehicle}]',
+                      '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'fix_wait_s:=0.0',
+                      '-p', 'map_pose_speed_mps:=0.0') as log:
         node = rclpy.create_node('cross_view_prior_test')
         got = []
         node.create_subscription(CrossViewPrior, 'cross_view/prior', got.append, RELIABLE_QOS)
@@ -252,10 +251,7 @@ def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
         assert aerial.valid, aerial.reason
         err = np.hypot(aerial.x_m - drone.T_map_cam[0, 3], aerial.y_m - drone.T_map_cam[1, 3])
         assert err < 3.0
-        assert proc.poll() is None, 'the node died'
+        assert log['proc'].poll() is None, 'the node died'
         node.destroy_node()
-    finally:
-        rclpy.try_shutdown()
-        proc.terminate()
-        out = proc.communicate(timeout=20)[0]
+    out = log['out']
     assert 'Traceback' not in out, out[-3000:]
