@@ -43,7 +43,8 @@ def _project(T, K, X):
 def make_problem(n_ground: int = 30, n_aerial: int = 12, n_points: int = 6000, seed: int = 0,
                  noise_px: float = 0.5, outlier_frac: float = 0.0, sigma_xy_m: float = 1.0,
                  sigma_yaw_rad: float = np.radians(2.0), max_pairs_per_image: int = 12,
-                 min_shared: int = 30, radius_m: float = 30.0) -> Problem:
+                 min_shared: int = 30, radius_m: float = 30.0, focal_scale: float = 1.0,
+                 intrinsics_every: int = 2) -> Problem:
     """Random points in 100 m x 100 m; ground cameras at 2 m (forward), aerial at 40-80 m.
 
     With ``radius_m`` > 35 the world grows for benchmarks: the ground loop has that radius,
@@ -60,6 +61,9 @@ def make_problem(n_ground: int = 30, n_aerial: int = 12, n_points: int = 6000, s
         X = np.column_stack([rng.uniform(0, 100, n_points), rng.uniform(0, 100, n_points),
                              rng.exponential(2.0, n_points).clip(0, 15)])
     intr = Intrinsics.default_for(W, H)
+    if focal_scale != 1.0:  # true focal differs from the mapper's f_init
+        intr = Intrinsics(W, H, intr.fx_px * focal_scale, intr.fy_px * focal_scale, intr.cx_px,
+                          intr.cy_px)
     K = intr.K
     ground, aerial = [], []
     for i in range(n_ground):  # forward along an arc, 2.5 m apart
@@ -106,7 +110,9 @@ def make_problem(n_ground: int = 30, n_aerial: int = 12, n_points: int = 6000, s
         kp = uv[ids] + rng.normal(0, noise_px, (len(ids), 2))
         vis.append({int(p): j for j, p in enumerate(ids)})
         images.append(ImageObservation(i, 'car0' if kind == GROUND else 'drone0', kind,
-                                       i * 100_000_000, None if i % 2 else intr, W, H, kp))
+                                       i * 100_000_000,
+                                       intr if intrinsics_every and i % intrinsics_every == 0
+                                       else None, W, H, kp))
         yaw = yaw_of_rotation(T[:3, :3])
         cov = np.diag([sigma_xy_m ** 2, sigma_xy_m ** 2, sigma_yaw_rad ** 2])
         noise = rng.multivariate_normal(np.zeros(3), cov)
@@ -490,3 +496,22 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
     assert out[True]['merged_landmarks'] > 20
     assert out[True]['landmarks'] < out[False]['landmarks'] - 20
     assert err[True] < err[False] < 1.0  # measured 0.44 m merged, 0.61 m not
+
+
+def test_focal_of_an_uncalibrated_camera_is_refined():
+    """No CameraInfo and a focal 20% off f_init: batch refinement finds it, ground improves."""
+    prob = make_problem(n_ground=30, n_aerial=10, n_points=4000, seed=9, focal_scale=0.8,
+                        intrinsics_every=0)
+    f_true = Intrinsics.default_for(W, H).fx_px * 0.8
+    kinds = {im.image_id: im.kind for im in prob.images}
+    res = {}
+    for refine in (False, True):
+        m = Mapper(MapperConfig(refine_focal=refine))
+        feed(m, prob)
+        err = position_errors(m, prob)
+        res[refine] = (np.mean([e for i, e in err.items() if kinds[i] == GROUND]),
+                       m.status()['registered'], m.cameras['car0'][1][0, 0])
+    assert res[False][2] == pytest.approx(f_true / 0.8)  # f_init kept without refinement
+    assert res[True][2] == pytest.approx(f_true, rel=0.03)
+    assert res[True][0] < 0.5 * res[False][0]  # measured 0.36 m against 1.29 m
+    assert res[True][1] >= res[False][1]

@@ -109,6 +109,33 @@ def projection_factor(uv: np.ndarray, noise, pkey: int, lkey: int, cal: gtsam.Ca
                                                 cal)
 
 
+def focal_key(cam_id: int) -> int:
+    """Key of a camera's focal-length variable."""
+    return gtsam.symbol('f', int(cam_id))
+
+
+def focal_calibration(K: np.ndarray) -> gtsam.Cal3Bundler:  # noqa: N803
+    """Single-focal calibration (no distortion) at K's mean focal and principal point."""
+    return gtsam.Cal3Bundler(0.5 * (K[0, 0] + K[1, 1]), 0.0, 0.0, K[0, 2], K[1, 2])
+
+
+def focal_prior(key: int, K: np.ndarray, sigma_px: float):  # noqa: N803
+    """Weak prior on the focal, distortion held at zero."""
+    return gtsam.PriorFactorCal3Bundler(key, focal_calibration(K), gaussian(
+        [sigma_px, 1e-6, 1e-6]))
+
+
+def projection_factor_with_focal(uv: np.ndarray, noise, pkey: int, lkey: int, fkey: int):
+    """Reprojection factor whose calibration (focal) is a variable too."""
+    return gtsam.GeneralSFMFactor2Cal3Bundler(gtsam.Point2(float(uv[0]), float(uv[1])), noise,
+                                              pkey, lkey, fkey)
+
+
+def focal_of(values: gtsam.Values, key: int) -> float:
+    """Focal (px) of a focal variable in a solution."""
+    return float(values.atCal3Bundler(key).fx())
+
+
 def pose_prior(key: int, T: np.ndarray, sigmas: Sequence[float]):  # noqa: N803
     """Full pose prior; sigmas in the body tangent [rot, trans]."""
     return gtsam.PriorFactorPose3(key, pose3(T), gaussian(sigmas))

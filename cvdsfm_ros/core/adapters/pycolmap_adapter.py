@@ -71,6 +71,32 @@ def absolute_pose(uv: np.ndarray, xyz: np.ndarray, cam: pycolmap.Camera, max_err
             'cov6': None if cov is None else np.asarray(cov)}
 
 
+def refine_focal(uv: np.ndarray, xyz: np.ndarray, cam: pycolmap.Camera, max_error_px: float,
+                 seed: int) -> Optional[float]:
+    """Focal length (px, mean of fx and fy) that PnP + refinement finds for these points.
+
+    For a camera without a calibration: the points should be inliers of an earlier PnP.
+    Returns None when no pose was found.
+    """
+    cam = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height,
+                          params=np.array(cam.params), camera_id=cam.camera_id)
+    eo = pycolmap.AbsolutePoseEstimationOptions()
+    eo.ransac.max_error = float(max_error_px)
+    eo.ransac.random_seed = int(seed)
+    ro = pycolmap.AbsolutePoseRefinementOptions()
+    ro.refine_focal_length = True
+    try:
+        r = pycolmap.estimate_and_refine_absolute_pose(
+            np.ascontiguousarray(uv, dtype=float), np.ascontiguousarray(xyz, dtype=float), cam,
+            eo, ro, False)
+    except (RuntimeError, ValueError) as e:
+        LOG.debug('pycolmap focal refinement failed: %s', e)
+        return None
+    if r is None:
+        return None
+    return float(np.mean(np.asarray(cam.params)[:2]))
+
+
 def _cv2_pnp(uv, xyz, cam, max_error_px) -> Optional[Dict[str, np.ndarray]]:
     K = cam.calibration_matrix()
     ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz.astype(np.float64), uv.astype(np.float64), K,

@@ -49,6 +49,12 @@ class MapperConfig:
     max_registrations_per_step: int = _f(50, 'images registered per step() at most', 1)
     prior_only_after_steps: int = _f(1, 'steps an image with a prior waits for matches before '
                                         'it is placed from its prior alone', 0)
+    refine_focal: bool = _f(True, 'geo frame: estimate the focal length of a camera without '
+                                  'CameraInfo (f_init = 1.2 max(W, H)) by batch adjustment')
+    focal_first_at_images: int = _f(10, 'registered images of such a camera before its first '
+                                        'focal estimate (again at each doubling)', 2)
+    focal_update_ratio: float = _f(0.02, 'relative focal change that rebuilds the factors',
+                                   0.0, 1.0)
     # triangulation and outliers
     min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
     max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)

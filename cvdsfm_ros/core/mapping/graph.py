@@ -390,6 +390,31 @@ class Graph:
         self.rebuild(result)
         return float(g.error(result))
 
+    def refine_focals(self, cams: Dict[int, np.ndarray], max_iterations: int):
+        """Batch LM with one focal variable per camera id in ``cams`` (id -> current K).
+
+        Returns ({camera id: focal px}, the solution's Values) or None on failure; the graph
+        itself is left as it is (rebuild it from the solution once the calibrations are set).
+        """
+        factors, vals, fkeys = [], gtsam.Values(self.estimate), {}
+        for cam_id, K in cams.items():  # noqa: N806
+            fkeys[cam_id] = ga.focal_key(cam_id)
+            vals.insert(fkeys[cam_id], ga.focal_calibration(K))
+            factors.append(ga.focal_prior(fkeys[cam_id], K, 0.5 * float(K[0, 0])))
+        for s in self.specs.values():
+            if s.kind == 'proj' and s.data['cam'] in fkeys:
+                factors.append(ga.projection_factor_with_focal(
+                    np.array(s.data['uv']), self.builder.proj_noise, s.keys[0], s.keys[1],
+                    fkeys[s.data['cam']]))
+            else:
+                factors.append(self.builder.build(s))
+        try:
+            result = ga.batch_lm(ga.graph(factors), vals, max_iterations)
+        except ga.GTSAM_ERRORS as e:
+            LOG.warning('focal refinement failed: %s', ga.brief(e))
+            return None
+        return {cid: ga.focal_of(result, k) for cid, k in fkeys.items()}, result
+
     def full_graph(self) -> gtsam.NonlinearFactorGraph:
         """All current factors as one NonlinearFactorGraph."""
         return ga.graph(self.builder.build(self.specs[i]) for i in sorted(self.specs))

@@ -121,6 +121,9 @@ class Mapper:
         self.images: Dict[Hashable, _Img] = {}
         self.by_idx: List[_Img] = []
         self.cameras: Dict[str, Tuple[int, np.ndarray, int, int]] = {}
+        self.calibrated: Dict[str, bool] = {}  # K from CameraInfo (else f_init, refined)
+        self._pending_K: Dict[str, np.ndarray] = {}  # noqa: N815 - applied at the next step
+        self._focal_next: Dict[str, int] = {}  # registered images at the next refinement
         self._lm_table: Dict[int, Dict[int, int]] = {}  # lm -> {img idx: kp}
         self.pending_priors: Dict[Hashable, PriorObservation] = {}
         self.pending_matches: List[Tuple[Hashable, Hashable, np.ndarray]] = []
@@ -167,12 +170,78 @@ class Mapper:
         return True
 
     def _camera_for(self, o: ImageObservation) -> int:
+        """Return the vehicle's camera id; its first calibration (CameraInfo) replaces f_init."""
         if o.vehicle not in self.cameras:
             intr = o.intrinsics or Intrinsics.default_for(o.width_px, o.height_px)
             cam_id = len(self.cameras) + 1
             self.cameras[o.vehicle] = (cam_id, intr.K, o.width_px, o.height_px)
             self.builder.set_camera(cam_id, intr.K)
+            self.calibrated[o.vehicle] = o.intrinsics is not None
+        elif o.intrinsics is not None and not self.calibrated[o.vehicle]:
+            self.calibrated[o.vehicle] = True
+            if not np.allclose(o.intrinsics.K, self.cameras[o.vehicle][1]):
+                self._pending_K[o.vehicle] = o.intrinsics.K
         return self.cameras[o.vehicle][0]
+
+    def set_camera_matrix(self, vehicle: str, K: np.ndarray) -> None:  # noqa: N803
+        """Use a new camera matrix for a vehicle; factors are rebuilt with it if any exist."""
+        cam_id, _, w, h = self.cameras[vehicle]
+        self.cameras[vehicle] = (cam_id, np.asarray(K, float), w, h)
+        self.builder.set_camera(cam_id, np.asarray(K, float))
+        if any(s.kind == 'proj' and s.data['cam'] == cam_id for s in self.graph.specs.values()):
+            self.graph.rebuild()
+            self._sync_if_rebuilt()
+
+    def _apply_pending_cameras(self) -> None:
+        for vehicle, K in list(self._pending_K.items()):  # noqa: N806
+            del self._pending_K[vehicle]
+            LOG.info('camera of %s: fx %.1f -> %.1f px', vehicle, self.cameras[vehicle][1][0, 0],
+                     K[0, 0])
+            self.set_camera_matrix(vehicle, K)
+
+    def _refine_focals(self) -> None:
+        """Re-estimate the focal of cameras without CameraInfo once they have enough images.
+
+        A batch adjustment over the whole graph with one focal variable per such camera (the
+        geo priors on the camera positions make it observable; PnP against the map alone is
+        not: the map absorbs a wrong focal). Runs when a camera's registered images reach
+        ``focal_first_at_images``, then at each doubling; a change beyond
+        ``focal_update_ratio`` rebuilds the factors with the new focal.
+        """
+        c = self.cfg
+        if not c.refine_focal:
+            return
+        counts: Dict[str, int] = {}
+        for img in self.by_idx:
+            if img.state == REGISTERED:
+                counts[img.obs.vehicle] = counts.get(img.obs.vehicle, 0) + 1
+        due = [v for v, ok in self.calibrated.items() if not ok and
+               counts.get(v, 0) >= self._focal_next.get(v, c.focal_first_at_images)]
+        if not due:
+            return
+        for v in due:
+            self._focal_next[v] = 2 * counts[v]
+        out = self.graph.refine_focals({self.cameras[v][0]: self.cameras[v][1] for v in due},
+                                       c.batch_max_iterations)
+        if out is None:
+            return
+        focals, solution = out
+        changed = False
+        for v in due:
+            cam_id, K, w, h = self.cameras[v]  # noqa: N806
+            f_new = focals.get(cam_id)
+            if f_new is None or not np.isfinite(f_new) or f_new <= 0 or \
+                    abs(f_new / (0.5 * (K[0, 0] + K[1, 1])) - 1.0) <= c.focal_update_ratio:
+                continue
+            LOG.info('camera of %s: focal %.1f -> %.1f px (batch adjustment)', v, K[0, 0], f_new)
+            K = K.copy()  # noqa: N806
+            K[0, 0] = K[1, 1] = f_new
+            self.cameras[v] = (cam_id, K, w, h)
+            self.builder.set_camera(cam_id, K)
+            changed = True
+        if changed:  # factors again, from the solution that goes with the new focals
+            self.graph.rebuild(solution)
+            self._sync_if_rebuilt()
 
     def add_prior(self, p: PriorObservation) -> bool:
         """Add (or replace) the prior of an image; the image may arrive later."""
@@ -325,6 +394,7 @@ class Mapper:
     def _step(self, res: StepResult) -> None:
         c = self.cfg
         self._sync_if_rebuilt()
+        self._apply_pending_cameras()
         if not self.initialized:
             self._try_initialize(res)
         if self.initialized:
@@ -344,6 +414,8 @@ class Mapper:
                 (self.num_registrations - len(res.registered)) // c.batch_every_n_images:
             self.graph.batch_refine(c.batch_max_iterations)
             self._sync_if_rebuilt()
+        if res.registered and self.geo:
+            self._refine_focals()
         if not self.geo:
             self._update_alignment()
 

@@ -83,7 +83,9 @@ def save(m, directory) -> None:
             'landmarks': {str(lm): {str(i): kp for i, kp in obs.items()}
                           for lm, obs in m._lm_table.items()},
             'specs': [[i, s.to_json()] for i, s in sorted(m.graph.specs.items())],
-            'pending_priors': [[k, _prior_to_json(p)] for k, p in m.pending_priors.items()]}
+            'pending_priors': [[k, _prior_to_json(p)] for k, p in m.pending_priors.items()],
+            'cameras': {v: {'K': np.asarray(K).tolist(), 'calibrated': m.calibrated[v]}
+                        for v, (_, K, _, _) in m.cameras.items()}}
     (d / 'mapper.json').write_text(json.dumps(meta))
     _write_colmap(m, d / 'colmap')
 
@@ -141,6 +143,13 @@ def load(directory, config: Optional[MapperConfig] = None):
         m.images[o.image_id] = img
         m.by_idx.append(img)
         m.tracks.add_image(n, len(o.keypoints))
+    for v, cam in meta.get('cameras', {}).items():  # refined / adopted calibrations
+        if v in m.cameras:
+            cam_id, _, w, h = m.cameras[v]
+            m.cameras[v] = (cam_id, np.array(cam['K'], float), w, h)
+            m.builder.set_camera(cam_id, np.array(cam['K'], float))
+            m.calibrated[v] = bool(cam['calibrated'])
+    m._pending_K.clear()
     for n, (a, b) in enumerate(meta['pairs']):
         m.tracks.add_matches(a, b, arr[f'm_{n}'])
     for lm, obs in meta['landmarks'].items():
