@@ -39,8 +39,7 @@ LOG = logging.getLogger(__name__)
 WAITING, REGISTERED, PRIOR_ONLY = 'waiting', 'registered', 'prior_only'
 
 
-#: x/y sigma of the x/y/yaw factor of a GPS-sourced prior: its x, y are the fix, which the GPS
-#: factor holds already (once, at full weight); the factor keeps the heading
+#: x/y sigma of the GPS factor when a GPS-sourced prior already holds x and y (not twice)
 GPS_XY_COUNTED_SIGMA_M = 1e3
 
 
@@ -355,14 +354,12 @@ class Mapper:
         w = pr.prior_weight(c.alpha, img.n_map_matches)
         if c.lambda_t > 0 and not img.prior_outlier:
             cov = p.covariance / (c.lambda_t * w)
-            if p.source == 'gps':  # the fix enters once, unweighted, as the GPS factor below
-                cov = cov.copy()
-                cov[:2, :] = cov[:, :2] = 0.0
-                cov[0, 0] = cov[1, 1] = GPS_XY_COUNTED_SIGMA_M ** 2
             specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
                                                        'cov': cov.tolist()}))
         if p.gps_enu_m is not None and p.gps_sigma_m is not None:
-            sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))
+            sig = np.array(np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,)))
+            if p.source == 'gps':  # x, y are in the prior already: the fix adds its height
+                sig[:2] = GPS_XY_COUNTED_SIGMA_M
             specs.append(FactorSpec('trans_prior', (key,),
                                     {'xyz': np.asarray(p.gps_enu_m, float).tolist(),
                                      'sigmas': sig.tolist()}))
