@@ -515,20 +515,3 @@ def test_focal_of_an_uncalibrated_camera_is_refined():
     assert res[True][2] == pytest.approx(f_true, rel=0.03)
     assert res[True][0] < 0.5 * res[False][0]  # measured 0.36 m against 1.29 m
     assert res[True][1] >= res[False][1]
-
-
-def test_gps_sourced_prior_is_counted_once():
-    """An image placed from its GPS alone keeps the GPS sigma (not sigma / sqrt 2)."""
-    from cvdsfm_ros.core.pipeline import gps_prior_observation
-    m = Mapper(MapperConfig())
-    kp = np.random.default_rng(0).uniform(0, 100, (50, 2))
-    m.add_image(ImageObservation('lone', 'car0', GROUND, 0, None, W, H, kp))
-    m.add_prior(gps_prior_observation('lone', np.array([10.0, -4.0, 2.0]), 3.0,
-                                      heading_rad=0.3, heading_sigma_rad=0.2))
-    for _ in range(3):
-        m.step()
-    r = m.poses()['lone']
-    assert r.mode == 'prior_only'
-    np.testing.assert_allclose(r.T_map_cam[:2, 3], [10.0, -4.0], atol=1e-6)
-    assert np.sqrt(r.cov6[0, 0]) == pytest.approx(3.0, rel=0.05)
-    assert np.sqrt(r.cov6[1, 1]) == pytest.approx(3.0, rel=0.05)

@@ -39,10 +39,6 @@ LOG = logging.getLogger(__name__)
 WAITING, REGISTERED, PRIOR_ONLY = 'waiting', 'registered', 'prior_only'
 
 
-#: x/y sigma of the GPS factor when a GPS-sourced prior already holds x and y (not twice)
-GPS_XY_COUNTED_SIGMA_M = 1e3
-
-
 @dataclass
 class ImageObservation:
     """An image's keypoints (original pixels) and camera."""
@@ -69,7 +65,6 @@ class PriorObservation:
     confidence: float = 1.0
     gps_enu_m: Optional[np.ndarray] = None
     gps_sigma_m: Optional[np.ndarray] = None
-    source: str = 'crossview'  # 'gps': x, y (and yaw) are the GPS fix itself
 
 
 @dataclass
@@ -357,9 +352,7 @@ class Mapper:
             specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
                                                        'cov': cov.tolist()}))
         if p.gps_enu_m is not None and p.gps_sigma_m is not None:
-            sig = np.array(np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,)))
-            if p.source == 'gps':  # x, y are in the prior already: the fix adds its height
-                sig[:2] = GPS_XY_COUNTED_SIGMA_M
+            sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))
             specs.append(FactorSpec('trans_prior', (key,),
                                     {'xyz': np.asarray(p.gps_enu_m, float).tolist(),
                                      'sigmas': sig.tolist()}))

@@ -37,7 +37,7 @@ def _prior_to_json(p) -> Optional[dict]:
             'confidence': p.confidence,
             'gps': None if p.gps_enu_m is None else np.asarray(p.gps_enu_m, float).tolist(),
             'gps_sigma': None if p.gps_sigma_m is None else
-            np.atleast_1d(np.asarray(p.gps_sigma_m, float)).tolist(), 'source': p.source}
+            np.atleast_1d(np.asarray(p.gps_sigma_m, float)).tolist()}
 
 
 def save(m, directory) -> None:
@@ -115,8 +115,7 @@ def _prior_from_json(image_id, d):
         return None
     return PriorObservation(image_id, d['x'], d['y'], d['yaw'], np.array(d['cov']),
                             d['confidence'], None if d['gps'] is None else np.array(d['gps']),
-                            None if d['gps_sigma'] is None else np.array(d['gps_sigma']),
-                            d.get('source', 'crossview'))
+                            None if d['gps_sigma'] is None else np.array(d['gps_sigma']))
 
 
 def load(directory, config: Optional[MapperConfig] = None):
