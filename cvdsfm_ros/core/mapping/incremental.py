@@ -185,12 +185,17 @@ class Mapper:
 
     def set_camera_matrix(self, vehicle: str, K: np.ndarray) -> None:  # noqa: N803
         """Use a new camera matrix for a vehicle; factors are rebuilt with it if any exist."""
-        cam_id, _, w, h = self.cameras[vehicle]
-        self.cameras[vehicle] = (cam_id, np.asarray(K, float), w, h)
-        self.builder.set_camera(cam_id, np.asarray(K, float))
+        cam_id = self._use_K(vehicle, K)
         if any(s.kind == 'proj' and s.data['cam'] == cam_id for s in self.graph.specs.values()):
             self.graph.rebuild()
             self._sync_if_rebuilt()
+
+    def _use_K(self, vehicle: str, K: np.ndarray) -> int:  # noqa: N802, N803
+        """Record a vehicle's camera matrix for new factors (existing ones keep theirs)."""
+        cam_id, _, w, h = self.cameras[vehicle]
+        self.cameras[vehicle] = (cam_id, np.asarray(K, float), w, h)
+        self.builder.set_camera(cam_id, np.asarray(K, float))
+        return cam_id
 
     def _apply_pending_cameras(self) -> None:
         for vehicle, K in list(self._pending_K.items()):  # noqa: N806
@@ -209,7 +214,7 @@ class Mapper:
         ``focal_update_ratio`` rebuilds the factors with the new focal.
         """
         c = self.cfg
-        if not c.refine_focal:
+        if not c.refine_focal or all(self.calibrated.values()):
             return
         counts: Dict[str, int] = {}
         for img in self.by_idx:
@@ -228,7 +233,7 @@ class Mapper:
         focals, solution = out
         changed = False
         for v in due:
-            cam_id, K, w, h = self.cameras[v]  # noqa: N806
+            cam_id, K, _, _ = self.cameras[v]  # noqa: N806
             f_new = focals.get(cam_id)
             if f_new is None or not np.isfinite(f_new) or f_new <= 0 or \
                     abs(f_new / (0.5 * (K[0, 0] + K[1, 1])) - 1.0) <= c.focal_update_ratio:
@@ -236,8 +241,7 @@ class Mapper:
             LOG.info('camera of %s: focal %.1f -> %.1f px (batch adjustment)', v, K[0, 0], f_new)
             K = K.copy()  # noqa: N806
             K[0, 0] = K[1, 1] = f_new
-            self.cameras[v] = (cam_id, K, w, h)
-            self.builder.set_camera(cam_id, K)
+            self._use_K(v, K)
             changed = True
         if changed:  # factors again, from the solution that goes with the new focals
             self.graph.rebuild(solution)
@@ -855,8 +859,8 @@ class Mapper:
                 continue
             m = self.tracks.matches(img.idx, other)
             la, lb = table[img.idx][m[:, 0]], table[other][m[:, 1]]
-            for a, b in zip(la[(la >= 0) & (lb >= 0) & (la != lb)],
-                            lb[(la >= 0) & (lb >= 0) & (la != lb)]):
+            two = (la >= 0) & (lb >= 0) & (la != lb)  # two landmarks for one match
+            for a, b in zip(la[two], lb[two]):
                 pair = (int(min(a, b)), int(max(a, b)))
                 votes[pair] = votes.get(pair, 0) + 1
         add: List[FactorSpec] = []
