@@ -146,16 +146,15 @@ class CrossViewPriorNode(Node):
         gps_xy, sigma, altitude, heading, heading_sigma = None, None, None, None, None
         stamp_ns = stamp_to_ns(msg.header.stamp)
         fix = self.fixes.nearest(vehicle, stamp_ns, self.cfg.fix_max_age_s, self.cfg.fix_wait_s)
-        coarse = None if fix is not None else self.map_poses.coarse(
+        # no fix: the map's latest pose of this vehicle (which also knows the heading)
+        coarse = fix if fix is not None else self.map_poses.coarse(
             vehicle, stamp_ns, self.cfg.map_pose_max_age_s)
-        if fix is not None:
-            gps_xy, sigma = fix.enu_m[:2], fix.sigma_h_m
-            altitude = float(fix.enu_m[2]) if kind == 'aerial' else None
-        elif coarse is not None:  # no fix: the map's latest pose of this vehicle
+        if coarse is not None:
             gps_xy, sigma = coarse.enu_m[:2], coarse.sigma_h_m
             altitude = float(coarse.enu_m[2]) if kind == 'aerial' else None
-            if np.isfinite(coarse.sigma_yaw_rad) and coarse.sigma_yaw_rad < math.pi / 2:
-                heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
+        if fix is None and coarse is not None and np.isfinite(coarse.sigma_yaw_rad) and \
+                coarse.sigma_yaw_rad < math.pi / 2:
+            heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
         pitch = self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None
         est = estimate_prior(self.estimators[kind], self._tile, image,
                              self.intrinsics.get(vehicle), kind, gps_xy, sigma,
