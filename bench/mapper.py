@@ -6,6 +6,11 @@ at 2 m along a loop, drones at 40-80 m, 0.5 px noise, priors with 1 m / 2 deg no
     python bench/mapper.py                     # sizes 50 200 500 (500: over 10 min)
     python bench/mapper.py --sizes 50 100 200  # what was measured here (~5 min, 2 shared cores)
     python bench/mapper.py --sizes 50 --set far_relinearize_factor=0  # plain iSAM2 relin.
+    python bench/mapper.py --set global_update_fraction=0  # iSAM2 updated after every image
+
+The step() time is averaged over the last max(10, size / 5) images: with deferred global
+updates (the default) that window holds two of them, so the mean is the amortized cost per
+image; the median is the latency of a typical image.
 
 ``--set`` overrides MapperConfig fields (the timing world and the accuracy table use them).
 """
@@ -52,7 +57,8 @@ def batch_time(m: Mapper, seed: int = 0, max_iterations: int = 10):
 
 
 def _print_row(r: dict) -> None:
-    print(f"| {r['size']} | {r['step_ms']:.0f} | {r['step_max_ms']:.0f} | "
+    print(f"| {r['size']} | {r['window']} | {r['step_ms']:.0f} | {r['step_median_ms']:.0f} | "
+          f"{r['step_max_ms']:.0f} | {r['global_updates']} | "
           f"{r['batch_s']:.2f} ({r['batch_iters']}) | {r['factors']} | {r['landmarks']} | "
           f"{r['mean_err_m']:.3f} |", flush=True)
 
@@ -69,7 +75,7 @@ def timing(sizes, n_points: int, seed: int, overrides: Optional[dict] = None) ->
     by_new = {}
     for a, b, idx, mask in prob.matches:
         by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
-    rows, times = [], []
+    rows, times, flushes = [], [], []
     todo = sorted(sizes)
     for im in prob.images:
         i = im.image_id
@@ -80,15 +86,21 @@ def timing(sizes, n_points: int, seed: int, overrides: Optional[dict] = None) ->
         t0 = time.perf_counter()
         m.step()
         times.append(time.perf_counter() - t0)
+        flushes.append(m.graph.num_flushes)
         n_reg = m.status()['registered']
         if todo and n_reg >= todo[0]:
             size = todo.pop(0)
-            window = np.array(times[-10:])
+            # the window spans at least two deferred global updates at the default fraction
+            n_win = max(10, size // 5)
+            window = np.array(times[-n_win:])
             bt, iters, nf = batch_time(m)
             err = position_errors(m, prob)
             st = m.status()
-            rows.append({'size': size, 'step_ms': 1e3 * window.mean(),
-                         'step_max_ms': 1e3 * window.max(), 'batch_s': bt,
+            rows.append({'size': size, 'window': len(window), 'step_ms': 1e3 * window.mean(),
+                         'step_median_ms': 1e3 * np.median(window),
+                         'step_max_ms': 1e3 * window.max(),
+                         'global_updates': flushes[-1] - flushes[-len(window) - 1]
+                         if len(flushes) > len(window) else flushes[-1], 'batch_s': bt,
                          'batch_iters': iters, 'factors': nf, 'landmarks': st['landmarks'],
                          'mean_err_m': float(np.mean(list(err.values())))})
             _print_row(rows[-1])
@@ -155,9 +167,9 @@ def main(argv=None) -> int:
               f"{r['sim3_mean']:.3f} | {r['reproj']:.3f} | {r['time_s']:.1f} |", flush=True)
     n_points = args.points or 25 * max(args.sizes)
     print(f'\n## Per-image update time vs one batch LM ({n_points} points)')
-    print('| registered | step() mean ms (last 10) | max ms | batch LM s (iters) | factors '
-          '| landmarks | mean err m |')
-    print('|---|---|---|---|---|---|---|', flush=True)
+    print('| registered | window (last images) | step() mean ms | median ms | max ms '
+          '| global updates in window | batch LM s (iters) | factors | landmarks | mean err m |')
+    print('|---|---|---|---|---|---|---|---|---|---|', flush=True)
     timing(args.sizes, n_points, args.seed, overrides)
     return 0
 

@@ -308,10 +308,14 @@ def test_outlier_matches_do_not_break_it():
     assert np.median(_aligned_errors(m, prob)) < 0.2
 
 
-def test_gtsam_exception_is_caught_and_mapping_continues():
-    """A landmark seen once makes iSAM2 throw; its factors are dropped, mapping goes on."""
+@pytest.mark.parametrize('fraction', [0.0, 0.1])
+def test_gtsam_exception_is_caught_and_mapping_continues(fraction):
+    """A landmark seen once makes iSAM2 throw; its factors are dropped, mapping goes on.
+
+    Plain iSAM2 (fraction 0) throws in the update; deferred, in the flush that follows.
+    """
     prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=4)
-    m = Mapper(MapperConfig())
+    m = Mapper(MapperConfig(global_update_fraction=fraction))
     half = Problem(prob.images[:12], prob.priors, [x for x in prob.matches if max(x[:2]) < 12],
                    prob.T_gt, prob.points)
     feed(m, half)
@@ -322,7 +326,13 @@ def test_gtsam_exception_is_caught_and_mapping_continues():
                      {'uv': [320.0, 240.0], 'cam': img.cam_id, 'img': 0, 'kp': 0,
                       'lm': 10 ** 6})
     ids = m.graph.update([bad], {ga.landmark_key(10 ** 6): np.array([50.0, 50.0, 1.0])})
-    assert ids == [None] and m.graph.num_failures >= 1
+    if fraction:
+        assert ids[0] is not None and m.graph.is_deferred(ga.landmark_key(10 ** 6))
+        assert m.graph.flush()
+        assert ids[0] not in m.graph.specs
+    else:
+        assert ids == [None]
+    assert m.graph.num_failures >= 1
     assert not m.graph.has(ga.landmark_key(10 ** 6))
     rest = Problem(prob.images[12:], prob.priors, [x for x in prob.matches if max(x[:2]) >= 12],
                    prob.T_gt, prob.points)
@@ -386,9 +396,9 @@ def _gap_to_optimum(m: Mapper) -> float:
 def test_local_relinearization_stays_at_the_optimum():
     """Far variables held at their linearization point: near the optimum, as accurate."""
     prob = make_problem(n_ground=16, n_aerial=4, n_points=1500, seed=6)
-    plain = Mapper(MapperConfig(far_relinearize_factor=0.0))
+    plain = Mapper(MapperConfig(far_relinearize_factor=0.0, global_update_fraction=0.0))
     feed(plain, prob)
-    local = Mapper(MapperConfig())
+    local = Mapper(MapperConfig(global_update_fraction=0.0))
     by_new: Dict[int, list] = {}
     for a, b, idx, mask in prob.matches:
         by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
@@ -515,3 +525,46 @@ def test_focal_of_an_uncalibrated_camera_is_refined():
     assert res[True][2] == pytest.approx(f_true, rel=0.03)
     assert res[True][0] < 0.5 * res[False][0]  # measured 0.36 m against 1.29 m
     assert res[True][1] >= res[False][1]
+
+
+def test_deferred_global_updates_match_plain_isam2():
+    """Images refined locally, iSAM2 fed in batches: as accurate, honest covariances."""
+    prob = make_problem(n_ground=30, n_aerial=10, n_points=2500, seed=1)
+    plain = Mapper(MapperConfig(global_update_fraction=0.0))
+    feed(plain, prob)
+    deferred = Mapper(MapperConfig(global_update_fraction=0.25))
+    by_new: Dict[int, list] = {}
+    for a, b, idx, mask in prob.matches:
+        by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
+    seen_deferred = 0
+    for im in prob.images:
+        deferred.add_image(im)
+        deferred.add_prior(prob.priors[im.image_id])
+        for a, b, idx, mask in by_new.get(im.image_id, []):
+            deferred.add_matches(a, b, idx, mask)
+        res = deferred.step()
+        g = deferred.graph
+        for i in res.registered:
+            key = ga.pose_key(deferred.images[i].slot)
+            if not g.is_deferred(key) or g.reference_pose(key) is None:
+                continue
+            seen_deferred += 1
+            # published before iSAM2 has it: the local covariance plus the map's
+            cov = res.changed[i].cov6
+            assert cov is not None and np.all(np.linalg.eigvalsh(cov) > 0)
+            local = ga.pose_cov_to_ros(g.local_covariance(key), res.changed[i].T_map_cam[:3, :3])
+            assert np.trace(cov[:3, :3]) > np.trace(local[:3, :3])
+    assert seen_deferred >= 5
+    assert deferred.has_idle_work() or deferred.status()['deferred_images'] == 0
+    deferred.step()  # idle: everything goes to iSAM2
+    assert not deferred.has_idle_work()
+    st = deferred.status()
+    assert st['registered'] >= plain.status()['registered'] - 2
+    assert st['global_updates'] < 0.5 * st['registered'] and st['deferred_images'] == 0
+    ea = np.mean(list(position_errors(plain, prob).values()))
+    eb = np.mean(list(position_errors(deferred, prob).values()))
+    assert eb < ea + 0.05, (ea, eb)
+    a, b = plain.poses(), deferred.poses()
+    common = [i for i in set(a) & set(b) if a[i].mode == b[i].mode == 'registered']
+    ratios = [np.trace(b[i].cov6[:3, :3]) / np.trace(a[i].cov6[:3, :3]) for i in common]
+    assert len(common) >= 0.8 * len(prob.images) and 0.67 < np.median(ratios) < 1.5

@@ -178,7 +178,9 @@ class MapperNode(Node):
                     self.mapper.add_prior(prior)
                     self.dirty = True
         if not self.dirty:
-            return
+            with self.lock:  # idle: flush deferred updates, relinearize held variables
+                if not self.mapper.has_idle_work():
+                    return
         with self.lock:
             self.dirty = False
             try:

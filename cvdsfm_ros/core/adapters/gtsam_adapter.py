@@ -50,6 +50,11 @@ def key_name(key: int) -> str:
     return f'{chr(s.chr())}{s.index()}'
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:  # noqa: N803
+    """6x6 adjoint of a pose (tangent order [rotation, translation]), as Pose3.AdjointMap."""
+    return np.asarray(pose3(T).AdjointMap())
+
+
 def pose3(T: np.ndarray) -> gtsam.Pose3:  # noqa: N803
     """Pose3 from a 4x4 matrix."""
     return gtsam.Pose3(np.asarray(T, dtype=float))

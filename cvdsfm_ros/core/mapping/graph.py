@@ -14,6 +14,14 @@ the iSAM2 thresholds; every other one is held (``noRelinKeys``) until its linear
 the far thresholds (``far_factor`` times the rotation threshold, ``far_translation_m``). Since
 the drift per image falls as the map grows, those wider relinearizations get rare; an idle
 step (:meth:`Graph.settle`) relinearizes whatever is held.
+
+Deferred updates: an exact iSAM2 update re-eliminates every clique between the new factors and
+the root, and where drones see most of the scene that is most of the camera tree, so its cost
+grows with the map. With ``defer`` set, :meth:`Graph.update` only records the factors and the
+new variables; :meth:`Graph.refine_local` optimizes the new variables with everything else held
+(a bounded problem, which also gives their covariance relative to the map) and
+:meth:`Graph.flush` hands all recorded changes to iSAM2 in one update, whose cost is shared by
+the images it carries.
 """
 
 from __future__ import annotations
@@ -129,6 +137,13 @@ class Graph:
         self.post_updates = post_updates
         self.pose_last = False
         self._pose_keys: Set[int] = set()
+        self.defer = False  # record updates until flush() (see the module docstring)
+        self._deferred: Dict[int, None] = {}  # spec ids not yet in iSAM2 (ordered set)
+        self._deferred_keys: Dict[int, None] = {}  # variables not yet in iSAM2
+        self._remove_slots: List[int] = []  # iSAM2 factor slots to remove at the flush
+        self._remove_keys: Set[int] = set()
+        self._local_cov: Dict[int, np.ndarray] = {}  # deferred pose -> cov given the map
+        self.num_flushes = 0
 
     # ---- queries
     def has(self, key: int) -> bool:
@@ -143,8 +158,39 @@ class Graph:
         """(3,) estimate of a landmark key."""
         return np.asarray(self.estimate.atPoint3(key))
 
+    def is_deferred(self, key: int) -> bool:
+        """Whether a variable waits for the next :meth:`flush` (not yet in iSAM2)."""
+        return key in self._deferred_keys
+
+    def has_idle_work(self) -> bool:
+        """Whether :meth:`settle` would do something (deferred changes, held variables)."""
+        return bool(self._deferred or self._remove_slots or self.held)
+
+    def num_deferred_poses(self) -> int:
+        """Return the number of pose variables waiting for the next :meth:`flush`."""
+        return sum(1 for k in self._deferred_keys if ga.is_pose_key(k))
+
+    def local_covariance(self, key: int) -> Optional[np.ndarray]:
+        """Body-frame covariance of a deferred pose given the map (from :meth:`refine_local`)."""
+        return self._local_cov.get(key)
+
+    def reference_pose(self, key: int) -> Optional[int]:
+        """Return the pose in iSAM2 sharing the most landmarks with a deferred pose (or None)."""
+        votes: Dict[int, int] = {}
+        for i in self.keys_of.get(key, ()):
+            s = self.specs[i]
+            if s.kind != 'proj':
+                continue
+            for j in self.keys_of.get(s.keys[1], ()):
+                o = self.specs[j]
+                if o.kind == 'proj' and o.keys[0] != key and o.keys[0] not in self._deferred_keys:
+                    votes[o.keys[0]] = votes.get(o.keys[0], 0) + 1
+        return max(votes, key=lambda k: (votes[k], -k)) if votes else None
+
     def marginal(self, key: int) -> Optional[np.ndarray]:
-        """Marginal covariance of a variable, None when GTSAM cannot give it."""
+        """Marginal covariance of a variable in iSAM2, None when GTSAM cannot give it."""
+        if key in self._deferred_keys:
+            return None
         try:
             return np.asarray(self.isam.marginalCovariance(key))
         except ga.GTSAM_ERRORS as e:
@@ -165,8 +211,12 @@ class Graph:
         """Add specs (with initial values of new keys), remove spec ids.
 
         Returns one entry per new spec: its id, or None where it was dropped. Never raises
-        on GTSAM errors: offending new factors are dropped and iSAM2 rebuilt.
+        on GTSAM errors: offending new factors are dropped and iSAM2 rebuilt. With ``defer``
+        set the change is only recorded (ids stay valid through the flush).
         """
+        if self.defer:
+            return self._record(new_specs, new_values, remove_ids)
+        self.flush(post=False)
         todo = list(enumerate(new_specs))
         new_values = dict(new_values)
         remove_ids = [i for i in remove_ids if i in self.specs]
@@ -197,6 +247,111 @@ class Graph:
                     return out
         return out
 
+    def _record(self, new_specs, new_values, remove_ids) -> List[Optional[int]]:
+        """Deferred form of :meth:`update`: bookkeeping now, iSAM2 at :meth:`flush`."""
+        for i in remove_ids:
+            if i not in self.specs:
+                continue
+            if i in self._deferred:
+                del self._deferred[i]
+            else:
+                self._remove_slots.append(self.slot_of[i])
+                self._remove_keys.update(self.specs[i].keys)
+            self.touched.update(self.specs[i].keys)
+        self._apply_removals(remove_ids)
+        for k, v in new_values.items():
+            v = v if isinstance(v, gtsam.Pose3) else np.asarray(v, dtype=float)
+            if self.estimate.exists(k):
+                self.estimate.update(k, v)
+            else:
+                self.estimate.insert(k, v)
+            if not self.isam.valueExists(k):
+                self._deferred_keys[k] = None
+        ids = []
+        for s in new_specs:
+            if all(self.estimate.exists(k) for k in s.keys):
+                ids.append(self._register(s, -1))
+                self._deferred[ids[-1]] = None
+                self.touched.update(s.keys)
+            else:
+                ids.append(None)
+        return ids
+
+    def refine_local(self, pose_keys: Iterable[int], max_iterations: int) -> None:
+        """LM over deferred poses and the deferred landmarks they see, the rest held fixed.
+
+        Also records each pose's covariance given the map (see :meth:`local_covariance`).
+        """
+        var = {k for k in pose_keys if k in self._deferred_keys}
+        var |= {self.specs[i].keys[1] for k in list(var) for i in self.keys_of.get(k, ())
+                if self.specs[i].kind == 'proj' and self.specs[i].keys[1] in self._deferred_keys}
+        if not var:
+            return
+        sids = sorted({i for k in var for i in self.keys_of.get(k, ())})
+        factors = [self.builder.build(self.specs[i]) for i in sids]
+        used = {k for i in sids for k in self.specs[i].keys}
+        vals = gtsam.Values()
+        for k in used:
+            v = ga.value_of(self.estimate, k)
+            vals.insert(k, v)
+            if k not in var:  # held: a tight prior where it is
+                factors.append(ga.pose_prior(k, ga.matrix(v), [1e-4] * 6) if ga.is_pose_key(k)
+                               else ga.point_prior(k, v, 1e-4))
+        g = ga.graph(factors)
+        try:
+            result = ga.batch_lm(g, vals, max_iterations)
+            marg = gtsam.Marginals(g, result)
+            for k in var:
+                self.estimate.update(k, ga.value_of(result, k))
+                if ga.is_pose_key(k):
+                    self._local_cov[k] = np.asarray(marg.marginalCovariance(k))
+        except ga.GTSAM_ERRORS as e:
+            LOG.warning('local refinement failed (%s); initial values kept', ga.brief(e))
+
+    def flush(self, post: bool = True) -> bool:
+        """Hand the recorded factors, variables and removals to iSAM2; returns whether any.
+
+        On a GTSAM error the recorded factors near the variable it names (all when it names
+        none) are dropped and iSAM2 is rebuilt from the rest.
+        """
+        if not (self._deferred or self._remove_slots):
+            return False
+        self.num_flushes += 1
+        ids = list(self._deferred)
+        used = {k for i in ids for k in self.specs[i].keys}
+        for k in [k for k in self._deferred_keys if k not in used]:
+            self.estimate.erase(k)  # a new variable whose factors were all removed again
+            del self._deferred_keys[k]
+        vals = {k: ga.value_of(self.estimate, k) for k in self._deferred_keys}
+        local = used | self._remove_keys
+        try:
+            res = self.isam.update(ga.graph(self.builder.build(self.specs[i]) for i in ids),
+                                   ga.values(vals), self._remove_slots,
+                                   self._constraints(vals), self._hold(local))
+        except ga.GTSAM_ERRORS as e:
+            self.num_failures += 1
+            bad = ga.nearby_key(e)
+            drop = [i for i in ids if bad is None or bad in self.specs[i].keys]
+            LOG.warning('iSAM2 update failed (%s); dropping %d new factors and rebuilding',
+                        ga.brief(e), len(drop))
+            self._apply_removals(drop)
+            self.rebuild()
+            return True
+        for i, slot in zip(ids, res.getNewFactorsIndices()):
+            self.slot_of[i] = int(slot)
+        self._clear_deferred()
+        self.estimate = self.isam.calculateEstimate()
+        if post and ids:
+            self.iterate(self.post_updates, local)
+        return True
+
+    def _clear_deferred(self) -> None:
+        self._deferred.clear()
+        self._deferred_keys.clear()
+        self._remove_slots = []
+        self._remove_keys = set()
+        self._local_cov.clear()
+
     def _update(self, new_specs, new_values, remove_ids, post: bool = True) -> List[int]:
         factors = [self.builder.build(s) for s in new_specs]
         slots = [self.slot_of[i] for i in remove_ids]
@@ -220,7 +375,10 @@ class Graph:
         """Keys iSAM2 must not relinearize: outside ``local`` and within the far thresholds."""
         if self._far is None or self.estimate.size() == 0:
             return None
-        keys = np.array(list(self.estimate.keys()), dtype=np.uint64)
+        keys = np.array([k for k in self.estimate.keys() if k not in self._deferred_keys],
+                        dtype=np.uint64)
+        if keys.size == 0:
+            return None
         is_pose = (keys >> np.uint64(56)) == np.uint64(ord('x'))
         try:
             delta = self.isam.getDelta()
@@ -248,8 +406,10 @@ class Graph:
     def settle(self, n: int) -> bool:
         """If variables were held, run n updates that relinearize everything as iSAM2 would.
 
-        Meant for idle time (a step that added nothing); returns whether it ran.
+        Meant for idle time (a step that added nothing); returns whether it ran. Deferred
+        changes are flushed first.
         """
+        self.flush(post=False)
         if not self.held:
             return False
         self.held = False
@@ -307,7 +467,14 @@ class Graph:
                 LOG.warning('extra iSAM2 update failed (%s); rebuilding', ga.brief(e))
                 self.rebuild()
                 return
-        self.estimate = self.isam.calculateEstimate()
+        self._set_estimate()
+
+    def _set_estimate(self) -> None:
+        """Take the iSAM2 estimate, with the deferred variables at their recorded values."""
+        est = self.isam.calculateEstimate()
+        for k in self._deferred_keys:
+            est.insert(k, ga.value_of(self.estimate, k))
+        self.estimate = est
 
     def rebuild(self, init: Optional[gtsam.Values] = None) -> None:
         """Recreate iSAM2 from all specs at ``init`` (default: the last estimate).
@@ -342,6 +509,7 @@ class Graph:
             for i, slot in zip(ids, res.getNewFactorsIndices()):
                 self._next = max(self._next, i + 1)
                 self._register_as(i, specs[i], int(slot))
+            self._clear_deferred()
             self.estimate = self.isam.calculateEstimate()
             self.held = False
             return

@@ -11,9 +11,14 @@ Mahalanobis), DLT triangulation of new union-find tracks (refined jointly by iSA
 reprojection factors, the paper's weighted x/y/yaw, relative-yaw and relative-motion priors,
 weak kind-specific tilt/height priors, and a drop of observations beyond ``max_reproj_px``.
 
-Not done: intrinsics are fixed per vehicle (f = 1.2 max(H, W) without calibration; no focal
-refinement); two landmarks of one physical point found through different tracks are not
-merged; landmarks are only re-checked when a pose that sees them is added.
+Also: further map pieces in the geo frame for images the map cannot take, merging of duplicate
+landmarks where pieces meet, focal refinement for cameras without CameraInfo (batch LM with a
+focal variable per camera) and, by default, deferred global updates: a registered image is
+refined with the map held (bounded work, a covariance given the map) and iSAM2 takes the new
+images' factors in one update once they reach ``global_update_fraction`` of its images, or at
+an idle step (see :mod:`cvdsfm_ros.core.mapping.graph`).
+
+Not done: landmarks are only re-checked when a pose that sees them is added.
 """
 
 from __future__ import annotations
@@ -117,6 +122,7 @@ class Mapper:
                            c.far_relinearize_factor, c.far_relinearize_translation_m,
                            c.relinearize_translation_m or None)
         self.graph.pose_last = c.landmarks_before_poses
+        self.graph.defer = c.global_update_fraction > 0
         self.tracks = Tracks()
         self.images: Dict[Hashable, _Img] = {}
         self.by_idx: List[_Img] = []
@@ -145,6 +151,8 @@ class Mapper:
         self._cov_stale: Dict[int, None] = {}  # ordered set
         self._rebuilds_seen = 0
         self._rebuilds_synced = 0
+        self._steps = 0
+        self._reproj_cache: Optional[Tuple[tuple, float]] = None
 
     # ------------------------------------------------------------------ inputs
     def add_image(self, o: ImageObservation) -> bool:
@@ -386,6 +394,7 @@ class Mapper:
         """Register what can be registered, place prior-only images, optimize."""
         t0 = time.perf_counter()
         res = StepResult()
+        self._steps += 1
         try:
             self._step(res)
         except Exception:  # noqa: BLE001 - the mapper must survive any data
@@ -408,8 +417,11 @@ class Mapper:
         self._place_prior_only(res)
         idle = not (res.registered or res.prior_only)
         if not idle:
+            if self._global_update_due():
+                self._flush()
             self.graph.iterate(c.extra_updates)
-        else:  # idle time: relinearize the held variables, refresh the marginals
+        else:  # idle time: flush, relinearize the held variables, refresh the marginals
+            self._forget_local_covariances()
             self.graph.settle(c.post_updates + 1)
         self._sync_if_rebuilt()
         self._expire_covariances(idle)
@@ -422,6 +434,28 @@ class Mapper:
             self._refine_focals()
         if not self.geo:
             self._update_alignment()
+
+    def has_idle_work(self) -> bool:
+        """Whether a step without new input would do something (flush, relinearize)."""
+        return self.graph.has_idle_work()
+
+    def _global_update_due(self) -> bool:
+        """Deferred mode: whether the poses waiting for iSAM2 reach the configured share."""
+        if not self.graph.defer:
+            return False
+        n_new = self.graph.num_deferred_poses()
+        n_map = sum(1 for i in self.by_idx if i.slot is not None) - n_new
+        return n_new > 0 and n_new >= self.cfg.global_update_fraction * n_map
+
+    def _flush(self) -> None:
+        """Hand the deferred factors to iSAM2 (their poses get iSAM2 marginals from now on)."""
+        self._forget_local_covariances()
+        self.graph.flush()
+        self._sync_if_rebuilt()
+
+    def _forget_local_covariances(self) -> None:
+        for k in [k for k in self._cov_cache if self.graph.is_deferred(k)]:
+            del self._cov_cache[k]
 
     def _register_all(self, res: StepResult) -> None:
         for _ in range(self.cfg.max_registrations_per_step - len(res.registered)):
@@ -598,6 +632,8 @@ class Mapper:
             specs.append(FactorSpec('trans_prior', (kb,), {'xyz': T_map_b[:3, 3].tolist(),
                                                            'sigmas': [sig] * 3}))
         ok = self._commit(specs, vals)
+        if self.graph.defer:  # a new piece: straight into iSAM2
+            self._flush()
         if not (self.graph.has(ka) and self.graph.has(kb)) or not ok:
             LOG.warning('initial pair %s-%s rejected by the optimizer', ia.obs.image_id,
                         ib.obs.image_id)
@@ -837,6 +873,8 @@ class Mapper:
             img.state, img.slot = was, old_slot
             img.failed_at = len(q)
             return False
+        if self.graph.defer:
+            self.graph.refine_local([key], self.cfg.local_refine_iterations)
         self.num_registrations += 1
         res.registered.append(img.obs.image_id)
         self._filter_landmarks(key)
@@ -1067,6 +1105,9 @@ class Mapper:
             specs += self._add_prior_factors(img, key, [], apply=False)
         if specs:
             self._commit(specs, vals)
+            if self.graph.defer:
+                self.graph.refine_local([k for k in vals if self.graph.has(k)],
+                                        self.cfg.local_refine_iterations)
 
     # ------------------------------------------------------------------ Variant A alignment
     def _update_alignment(self) -> None:
@@ -1126,9 +1167,7 @@ class Mapper:
         T = self._current_T(img)
         cov = None
         if with_cov:
-            if key not in self._cov_cache:
-                self._cov_cache[key] = self.graph.marginal(key)
-            m = self._cov_cache[key]
+            m = self._marginal(key)
             cov = None if m is None else ga.pose_cov_to_ros(m, T[:3, :3])
         if not self.geo and self.alignment is not None:
             s, R, t = self.alignment
@@ -1141,6 +1180,33 @@ class Mapper:
                 cov = A @ cov @ A.T
             T = T2
         return PoseResult(T, cov, img.state, self._num_proj(key))
+
+    def _marginal(self, key: int) -> Optional[np.ndarray]:
+        """Body-frame marginal of a pose (cached): iSAM2's, or for a deferred pose its local one.
+
+        A deferred pose's covariance given the map is combined with the marginal of the pose in
+        iSAM2 that shares most landmarks with it: ``Ad C_ref Ad^T + C_local``, Ad the adjoint of
+        the inverse relative pose (first-order, the map moving rigidly with that pose).
+        """
+        if key in self._cov_cache:
+            return self._cov_cache[key]
+        g = self.graph
+        if not g.is_deferred(key):
+            self._cov_cache[key] = g.marginal(key)
+            return self._cov_cache[key]
+        local = g.local_covariance(key)
+        if local is None:
+            return None
+        ref = g.reference_pose(key)
+        cov = local
+        if ref is not None:
+            c_ref = self._marginal(ref)
+            if c_ref is None:
+                return None
+            Ad = ga.adjoint(np.linalg.inv(g.pose(key)) @ g.pose(ref))  # noqa: N806
+            cov = local + Ad @ c_ref @ Ad.T
+        self._cov_cache[key] = cov
+        return cov
 
     def poses(self, with_covariance: Optional[bool] = None) -> Dict[Hashable, PoseResult]:
         """Every placed image's pose (map frame; local frame in Variant A until aligned)."""
@@ -1181,10 +1247,16 @@ class Mapper:
         return self._lm_table
 
     def mean_reprojection_px(self) -> float:
-        """Mean reprojection error over all observations (px)."""
+        """Mean reprojection error over all observations (px), computed once per step."""
+        state = (self._steps, len(self.graph.specs), self.graph.num_rebuilds,
+                 self.graph.num_flushes)
+        if self._reproj_cache is not None and self._reproj_cache[0] == state:
+            return self._reproj_cache[1]
         errs = self._reproj_errors([i for i, s in self.graph.specs.items() if s.kind == 'proj'])
         errs = errs[np.isfinite(errs)]
-        return float(np.mean(errs)) if len(errs) else float('nan')
+        value = float(np.mean(errs)) if len(errs) else float('nan')
+        self._reproj_cache = (state, value)
+        return value
 
     def status(self) -> Dict[str, object]:
         """Return counts and state for the MapperStatus message."""
@@ -1201,7 +1273,11 @@ class Mapper:
                 'mean_reprojection_px': self.mean_reprojection_px(),
                 'last_update_s': self.last_update_s, 'state': state,
                 'gtsam_failures': self.graph.num_failures, 'pieces': self.num_pieces,
-                'merged_landmarks': self.num_merged}
+                'merged_landmarks': self.num_merged, 'global_updates': self.graph.num_flushes,
+                'deferred_images': self.graph.num_deferred_poses(),
+                'message': f'{self.num_pieces} map pieces, '
+                           f'{self.graph.num_deferred_poses()} images refined locally, '
+                           f'waiting for the next global update'}
 
     def save(self, directory) -> None:
         """Save as a COLMAP model plus what rebuilds the graph (see persistence)."""
