@@ -65,7 +65,7 @@ def _print_row(r: dict) -> None:
 
 def timing(sizes, n_points: int, seed: int, overrides: Optional[dict] = None) -> list:
     """Feed one growing problem, time step() per image around each size, batch LM there."""
-    n_total = max(sizes)
+    n_total = int(1.1 * max(sizes))  # a few images never register: room to reach each size
     n_aerial = max(n_total // 5, 1)
     n_ground = n_total - n_aerial
     radius = max(30.0, 2.5 * n_ground / (2 * np.pi) * 0.8)
@@ -104,6 +104,9 @@ def timing(sizes, n_points: int, seed: int, overrides: Optional[dict] = None) ->
                          'batch_iters': iters, 'factors': nf, 'landmarks': st['landmarks'],
                          'mean_err_m': float(np.mean(list(err.values())))})
             _print_row(rows[-1])
+    if todo:
+        print(f'| (sizes {todo} not reached: {m.status()["registered"]} registered of '
+              f'{len(prob.images)}) |', flush=True)
     return rows
 
 

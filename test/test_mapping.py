@@ -560,7 +560,8 @@ def test_deferred_global_updates_match_plain_isam2():
     assert not deferred.has_idle_work()
     st = deferred.status()
     assert st['registered'] >= plain.status()['registered'] - 2
-    assert st['global_updates'] < 0.5 * st['registered'] and st['deferred_images'] == 0
+    # batches: about ten scheduled at this fraction, two new pieces, a few early ones on drift
+    assert st['global_updates'] < 0.75 * st['registered'] and st['deferred_images'] == 0
     ea = np.mean(list(position_errors(plain, prob).values()))
     eb = np.mean(list(position_errors(deferred, prob).values()))
     assert eb < ea + 0.05, (ea, eb)

@@ -439,13 +439,13 @@ class Mapper:
         """Whether a step without new input would do something (flush, relinearize)."""
         return self.graph.has_idle_work()
 
-    def _global_update_due(self) -> bool:
-        """Deferred mode: whether the poses waiting for iSAM2 reach the configured share."""
+    def _global_update_due(self, share: float = 1.0) -> bool:
+        """Deferred mode: whether the poses waiting for iSAM2 reach share x the set fraction."""
         if not self.graph.defer:
             return False
         n_new = self.graph.num_deferred_poses()
         n_map = sum(1 for i in self.by_idx if i.slot is not None) - n_new
-        return n_new > 0 and n_new >= self.cfg.global_update_fraction * n_map
+        return n_new > 0 and n_new >= share * self.cfg.global_update_fraction * n_map
 
     def _flush(self) -> None:
         """Hand the deferred factors to iSAM2 (their poses get iSAM2 marginals from now on)."""
@@ -781,6 +781,14 @@ class Mapper:
                 img.failed_at, img.failed_reg = len(q), self.num_registrations
                 continue
             T, inl, unc = r
+            if self._global_update_due(0.5) and self._prior_d2(img, T) > \
+                    self.cfg.max_prior_mahalanobis_sq:
+                # the map may have drifted from its priors since the last global update (at
+                # most twice the scheduled rate of global updates)
+                LOG.debug('image %s disagrees with its prior: global update first',
+                          img.obs.image_id)
+                self._flush()
+                return self._register_next(res)
             if not self._prior_agrees(img, T, int(inl.sum()), res):
                 img.failed_at, img.failed_reg = len(q), self.num_registrations
                 continue
@@ -819,15 +827,11 @@ class Mapper:
         registration is rejected. (PnP alone does not overrule: where the map itself is off,
         every prior would disagree and the map would lose its anchor.)
         """
-        p = img.prior
-        if p is None or not self.geo:
-            return True
-        e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
-        d2 = float(e @ np.linalg.solve(p.covariance, e))
+        d2 = self._prior_d2(img, T)
         if d2 <= self.cfg.max_prior_mahalanobis_sq:
             return True
         if self.cfg.trust_pnp_inliers and n_inliers >= self.cfg.trust_pnp_inliers and \
-                self._gps_agrees(p, T):
+                self._gps_agrees(img.prior, T):
             LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
                      'prior left out', img.obs.image_id, n_inliers, d2)
             img.prior_outlier = True
@@ -837,6 +841,14 @@ class Mapper:
         self.num_rejected += 1
         res.rejected.append(img.obs.image_id)
         return False
+
+    def _prior_d2(self, img: _Img, T: np.ndarray) -> float:  # noqa: N803
+        """Squared Mahalanobis distance of a pose's x/y/yaw to the image's prior (0: none)."""
+        p = img.prior
+        if p is None or not self.geo:
+            return 0.0
+        e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
+        return float(e @ np.linalg.solve(p.covariance, e))
 
     def _gps_agrees(self, p: PriorObservation, T: np.ndarray) -> bool:  # noqa: N803
         """Whether a camera position lies within the gate of the prior's GPS (if it has one)."""
