@@ -421,7 +421,7 @@ class Mapper:
                 self._flush()
             self.graph.iterate(c.extra_updates)
         else:  # idle time: flush, relinearize the held variables, refresh the marginals
-            self._forget_local_covariances()
+            self._flush()
             self.graph.settle(c.post_updates + 1)
         self._sync_if_rebuilt()
         self._expire_covariances(idle)
@@ -439,18 +439,22 @@ class Mapper:
         """Whether a step without new input would do something (flush, relinearize)."""
         return self.graph.has_idle_work()
 
-    def _global_update_due(self, share: float = 1.0) -> bool:
-        """Deferred mode: whether the poses waiting for iSAM2 reach share x the set fraction."""
+    def _global_update_due(self) -> bool:
+        """Deferred mode: whether the poses waiting for iSAM2 reach the set fraction."""
         if not self.graph.defer:
             return False
         n_new = self.graph.num_deferred_poses()
         n_map = sum(1 for i in self.by_idx if i.slot is not None) - n_new
-        return n_new > 0 and n_new >= share * self.cfg.global_update_fraction * n_map
+        return n_new > 0 and n_new >= self.cfg.global_update_fraction * n_map
 
     def _flush(self) -> None:
         """Hand the deferred factors to iSAM2 (their poses get iSAM2 marginals from now on)."""
         self._forget_local_covariances()
-        self.graph.flush()
+        if self.graph.flush():
+            # the map moved: images that failed against the old one get another try
+            for img in self.by_idx:
+                if img.state != REGISTERED:
+                    img.failed_at = img.failed_reg = 0
         self._sync_if_rebuilt()
 
     def _forget_local_covariances(self) -> None:
@@ -781,14 +785,6 @@ class Mapper:
                 img.failed_at, img.failed_reg = len(q), self.num_registrations
                 continue
             T, inl, unc = r
-            if self._global_update_due(0.5) and self._prior_d2(img, T) > \
-                    self.cfg.max_prior_mahalanobis_sq:
-                # the map may have drifted from its priors since the last global update (at
-                # most twice the scheduled rate of global updates)
-                LOG.debug('image %s disagrees with its prior: global update first',
-                          img.obs.image_id)
-                self._flush()
-                return self._register_next(res)
             if not self._prior_agrees(img, T, int(inl.sum()), res):
                 img.failed_at, img.failed_reg = len(q), self.num_registrations
                 continue
