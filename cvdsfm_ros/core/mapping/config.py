@@ -112,6 +112,8 @@ class MapperConfig:
                                             'the images in it, or at an idle step (0 = every '
                                             'image at once, plain iSAM2)', 0.0, 10.0)
     local_refine_iterations: int = _f(5, 'LM iterations of that local refinement', 1)
+    global_update_post_updates: int = _f(1, 'extra iSAM2 update() calls after a global update '
+                                            '(the new variables arrive locally refined)', 0)
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')

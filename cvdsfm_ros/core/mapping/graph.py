@@ -308,8 +308,10 @@ class Graph:
         except ga.GTSAM_ERRORS as e:
             LOG.warning('local refinement failed (%s); initial values kept', ga.brief(e))
 
-    def flush(self, post: bool = True) -> bool:
+    def flush(self, post: bool = True, iterations: Optional[int] = None) -> bool:
         """Hand the recorded factors, variables and removals to iSAM2; returns whether any.
+
+        ``iterations`` extra iSAM2 steps follow (default, with ``post``: ``post_updates``).
 
         On a GTSAM error the recorded factors near the variable it names (all when it names
         none) are dropped and iSAM2 is rebuilt from the rest.
@@ -342,7 +344,7 @@ class Graph:
         self._clear_deferred()
         self.estimate = self.isam.calculateEstimate()
         if post and ids:
-            self.iterate(self.post_updates, local)
+            self.iterate(self.post_updates if iterations is None else iterations, local)
         return True
 
     def _clear_deferred(self) -> None:

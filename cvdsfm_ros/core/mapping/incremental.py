@@ -152,6 +152,7 @@ class Mapper:
         self._rebuilds_seen = 0
         self._rebuilds_synced = 0
         self._steps = 0
+        self._merge_after_flush: List[int] = []  # images registered since the last flush
         self._reproj_cache: Optional[Tuple[tuple, float]] = None
 
     # ------------------------------------------------------------------ inputs
@@ -450,11 +451,18 @@ class Mapper:
     def _flush(self) -> None:
         """Hand the deferred factors to iSAM2 (their poses get iSAM2 marginals from now on)."""
         self._forget_local_covariances()
-        if self.graph.flush():
-            # the map moved: images that failed against the old one get another try
+        if self.graph.flush(iterations=self.cfg.global_update_post_updates):
+            # the map moved: images that failed against the old one get another try, and
+            # landmarks that only now reproject together (e.g. two pieces) can merge
             for img in self.by_idx:
                 if img.state != REGISTERED:
                     img.failed_at = img.failed_reg = 0
+            self._sync_if_rebuilt()
+            reg = {i.idx: i for i in self._registered()}
+            for idx in self._merge_after_flush:
+                if idx in reg:
+                    self._merge_duplicates(reg[idx], reg)
+        self._merge_after_flush = []
         self._sync_if_rebuilt()
 
     def _forget_local_covariances(self) -> None:
@@ -888,6 +896,8 @@ class Mapper:
         self._filter_landmarks(key)
         if self.cfg.merge_landmarks:
             self._merge_duplicates(img, reg)
+            if self.graph.defer:
+                self._merge_after_flush.append(img.idx)
         return True
 
     def _merge_duplicates(self, img: _Img, reg: Dict[int, _Img]) -> None:
