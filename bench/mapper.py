@@ -3,7 +3,7 @@
 Synthetic correspondences (no rendering), from test/test_mapping.make_problem: ground cameras
 at 2 m along a loop, drones at 40-80 m, 0.5 px noise, priors with 1 m / 2 deg noise.
 
-    python bench/mapper.py                     # sizes 50 200 500 (500: over 10 min)
+    python bench/mapper.py                     # sizes 50 200 500 (~10 min, 2 shared cores)
     python bench/mapper.py --sizes 50 100 200  # what was measured here (~5 min, 2 shared cores)
     python bench/mapper.py --sizes 50 --set far_relinearize_factor=0  # plain iSAM2 relin.
     python bench/mapper.py --set global_update_fraction=0  # iSAM2 updated after every image
