@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import gtsam
 import numpy as np
@@ -11,7 +11,7 @@ import pytest
 
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
 from cvdsfm_ros.core.mapping import (ImageObservation, Mapper, MapperConfig,
-                                     PriorObservation)
+                                     PriorObservation, StepResult)
 from cvdsfm_ros.core.mapping import priors as pr
 from cvdsfm_ros.core.mapping.graph import FactorSpec
 from cvdsfm_ros.core.types import AERIAL, GROUND, Intrinsics, yaw_of_rotation
@@ -139,8 +139,12 @@ def make_problem(n_ground: int = 30, n_aerial: int = 12, n_points: int = 6000, s
 
 
 def feed(m: Mapper, prob: Problem, with_priors: bool = True, skip: Tuple[int, ...] = (),
-         step_every: int = 1) -> None:
-    """Online order: image i, its prior, its matches to earlier images, then step()."""
+         step_every: int = 1, final_steps: int = 2,
+         on_step: Optional[Callable[[StepResult], None]] = None) -> None:
+    """Online order: image i, its prior, its matches to earlier images, then step().
+
+    ``final_steps`` idle steps follow the stream; ``on_step`` sees each step's result.
+    """
     by_new: Dict[int, list] = {}
     for a, b, idx, mask in prob.matches:
         by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
@@ -154,8 +158,10 @@ def feed(m: Mapper, prob: Problem, with_priors: bool = True, skip: Tuple[int, ..
                 continue
             m.add_matches(a, b, idx, mask)
         if (k + 1) % step_every == 0:
-            m.step()
-    for _ in range(2):
+            res = m.step()
+            if on_step is not None:
+                on_step(res)
+    for _ in range(final_steps):
         m.step()
 
 
@@ -399,15 +405,7 @@ def test_local_relinearization_stays_at_the_optimum():
     plain = Mapper(MapperConfig(far_relinearize_factor=0.0, global_update_fraction=0.0))
     feed(plain, prob)
     local = Mapper(MapperConfig(global_update_fraction=0.0))
-    by_new: Dict[int, list] = {}
-    for a, b, idx, mask in prob.matches:
-        by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
-    for im in prob.images:  # online, no idle step
-        local.add_image(im)
-        local.add_prior(prob.priors[im.image_id])
-        for a, b, idx, mask in by_new.get(im.image_id, []):
-            local.add_matches(a, b, idx, mask)
-        local.step()
+    feed(local, prob, final_steps=0)  # online, no idle step
     assert plain.graph.num_held == 0 and local.graph.num_held > 0 and local.graph.held
     gap_plain, gap_online = _gap_to_optimum(plain), _gap_to_optimum(local)
     local.step()  # idle: relinearizes what was held
@@ -533,34 +531,30 @@ def test_deferred_global_updates_match_plain_isam2():
     plain = Mapper(MapperConfig(global_update_fraction=0.0))
     feed(plain, prob)
     deferred = Mapper(MapperConfig(global_update_fraction=0.25))
-    by_new: Dict[int, list] = {}
-    for a, b, idx, mask in prob.matches:
-        by_new.setdefault(max(a, b), []).append((a, b, idx, mask))
-    seen_deferred = 0
-    for im in prob.images:
-        deferred.add_image(im)
-        deferred.add_prior(prob.priors[im.image_id])
-        for a, b, idx, mask in by_new.get(im.image_id, []):
-            deferred.add_matches(a, b, idx, mask)
-        res = deferred.step()
-        g = deferred.graph
+    g = deferred.graph
+    seen_deferred = []
+
+    def check(res: StepResult) -> None:
         for i in res.registered:
             key = ga.pose_key(deferred.images[i].slot)
             if not g.is_deferred(key) or g.reference_pose(key) is None:
                 continue
-            seen_deferred += 1
+            seen_deferred.append(i)
             # published before iSAM2 has it: the local covariance plus the map's
             cov = res.changed[i].cov6
             assert cov is not None and np.all(np.linalg.eigvalsh(cov) > 0)
             local = ga.pose_cov_to_ros(g.local_covariance(key), res.changed[i].T_map_cam[:3, :3])
             assert np.trace(cov[:3, :3]) > np.trace(local[:3, :3])
-    assert seen_deferred >= 5
+
+    feed(deferred, prob, final_steps=0, on_step=check)
+    assert len(seen_deferred) >= 5
     assert deferred.has_idle_work() or deferred.status()['deferred_images'] == 0
     deferred.step()  # idle: everything goes to iSAM2
     assert not deferred.has_idle_work()
     st = deferred.status()
     assert st['registered'] >= plain.status()['registered'] - 2
-    # batches: about ten scheduled at this fraction, two new pieces, a few early ones on drift
+    # batches: about ten scheduled at this fraction, two new pieces, and the early steps
+    # (while the map has fewer than 1 / fraction images, every step updates)
     assert st['global_updates'] < 0.75 * st['registered'] and st['deferred_images'] == 0
     ea = np.mean(list(position_errors(plain, prob).values()))
     eb = np.mean(list(position_errors(deferred, prob).values()))

@@ -216,7 +216,7 @@ class Graph:
         """
         if self.defer:
             return self._record(new_specs, new_values, remove_ids)
-        self.flush(post=False)
+        self.flush()
         todo = list(enumerate(new_specs))
         new_values = dict(new_values)
         remove_ids = [i for i in remove_ids if i in self.specs]
@@ -308,10 +308,10 @@ class Graph:
         except ga.GTSAM_ERRORS as e:
             LOG.warning('local refinement failed (%s); initial values kept', ga.brief(e))
 
-    def flush(self, post: bool = True, iterations: Optional[int] = None) -> bool:
+    def flush(self, iterations: int = 0) -> bool:
         """Hand the recorded factors, variables and removals to iSAM2; returns whether any.
 
-        ``iterations`` extra iSAM2 steps follow (default, with ``post``: ``post_updates``).
+        ``iterations`` extra iSAM2 steps follow when factors were added.
 
         On a GTSAM error the recorded factors near the variable it names (all when it names
         none) are dropped and iSAM2 is rebuilt from the rest.
@@ -343,8 +343,8 @@ class Graph:
             self.slot_of[i] = int(slot)
         self._clear_deferred()
         self.estimate = self.isam.calculateEstimate()
-        if post and ids:
-            self.iterate(self.post_updates if iterations is None else iterations, local)
+        if ids:
+            self.iterate(iterations, local)
         return True
 
     def _clear_deferred(self) -> None:
@@ -411,7 +411,7 @@ class Graph:
         Meant for idle time (a step that added nothing); returns whether it ran. Deferred
         changes are flushed first.
         """
-        self.flush(post=False)
+        self.flush()
         if not self.held:
             return False
         self.held = False

@@ -451,19 +451,19 @@ class Mapper:
     def _flush(self) -> None:
         """Hand the deferred factors to iSAM2 (their poses get iSAM2 marginals from now on)."""
         self._forget_local_covariances()
-        if self.graph.flush(iterations=self.cfg.global_update_post_updates):
+        flushed = self.graph.flush(self.cfg.global_update_post_updates)
+        self._sync_if_rebuilt()
+        if flushed:
             # the map moved: images that failed against the old one get another try, and
             # landmarks that only now reproject together (e.g. two pieces) can merge
             for img in self.by_idx:
                 if img.state != REGISTERED:
                     img.failed_at = img.failed_reg = 0
-            self._sync_if_rebuilt()
             reg = {i.idx: i for i in self._registered()}
             for idx in self._merge_after_flush:
                 if idx in reg:
                     self._merge_duplicates(reg[idx], reg)
         self._merge_after_flush = []
-        self._sync_if_rebuilt()
 
     def _forget_local_covariances(self) -> None:
         for k in [k for k in self._cov_cache if self.graph.is_deferred(k)]:
@@ -1124,8 +1124,7 @@ class Mapper:
         if specs:
             self._commit(specs, vals)
             if self.graph.defer:
-                self.graph.refine_local([k for k in vals if self.graph.has(k)],
-                                        self.cfg.local_refine_iterations)
+                self.graph.refine_local(vals, self.cfg.local_refine_iterations)
 
     # ------------------------------------------------------------------ Variant A alignment
     def _update_alignment(self) -> None:
@@ -1279,6 +1278,7 @@ class Mapper:
     def status(self) -> Dict[str, object]:
         """Return counts and state for the MapperStatus message."""
         states = [i.state for i in self.by_idx]
+        n_deferred = self.graph.num_deferred_poses()
         if not self.initialized:
             state = 'waiting_for_init'
         elif self.geo:
@@ -1292,10 +1292,9 @@ class Mapper:
                 'last_update_s': self.last_update_s, 'state': state,
                 'gtsam_failures': self.graph.num_failures, 'pieces': self.num_pieces,
                 'merged_landmarks': self.num_merged, 'global_updates': self.graph.num_flushes,
-                'deferred_images': self.graph.num_deferred_poses(),
-                'message': f'{self.num_pieces} map pieces, '
-                           f'{self.graph.num_deferred_poses()} images refined locally, '
-                           f'waiting for the next global update'}
+                'deferred_images': n_deferred,
+                'message': f'{self.num_pieces} map pieces, {n_deferred} images refined '
+                           f'locally, waiting for the next global update'}
 
     def save(self, directory) -> None:
         """Save as a COLMAP model plus what rebuilds the graph (see persistence)."""
