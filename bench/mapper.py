@@ -48,12 +48,10 @@ def batch_time(m: Mapper, seed: int = 0, max_iterations: int = 10):
             init.insert(k, est.atPose3(k).retract(xi))
         else:
             init.insert(k, np.asarray(est.atPoint3(k)) + rng.normal(0, 0.3, 3))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
+    info: dict = {}
     t0 = time.perf_counter()
-    opt = gtsam.LevenbergMarquardtOptimizer(g, init, params)
-    opt.optimize()
-    return time.perf_counter() - t0, opt.iterations(), g.size()
+    ga.batch_lm(g, init, max_iterations, info=info)
+    return time.perf_counter() - t0, info['iterations'], g.size()
 
 
 def _print_row(r: dict) -> None:

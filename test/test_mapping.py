@@ -234,6 +234,42 @@ def test_partial_prior_factor_error_and_jacobians():
     assert np.allclose(np.abs(A), np.abs(L @ J), atol=1e-8)
 
 
+def test_isam2_hands_custom_factors_its_values_without_copying():
+    """With the linearization-point view held, prior factors see iSAM2's own Values object.
+
+    Without it pybind11 copies every variable into each CustomFactor call, which made an
+    iSAM2 update grow with (prior factors) x (variables); the Graph holds the view.
+    """
+    isam = ga.isam2(0.01, 1)
+    view = ga.linearization_point_view(isam)
+    same: List[bool] = []
+
+    def fn(this, values, jacobians):
+        same.append(values is view)
+        e = np.asarray(values.atPose3(this.keys()[0]).translation()) - 1.0
+        if jacobians is not None:
+            jacobians[0] = np.c_[np.zeros((3, 3)), values.atPose3(this.keys()[0]).rotation()
+                                 .matrix()]
+        return e
+
+    keys = [gtsam.symbol('x', i) for i in range(3)]
+    factors = [ga.custom_factor(ga.gaussian([1.0] * 3), [k], fn) for k in keys]
+    factors += [ga.pose_prior(k, np.eye(4), [0.1] * 6) for k in keys]
+    isam.update(ga.graph(factors), ga.values({k: gtsam.Pose3() for k in keys}))
+    assert len(same) >= len(keys) and all(same)
+    assert view.size() == len(keys)  # a live view of the linearization point
+    # the mapper's graph holds the view of each iSAM2 it creates, a rebuild's too
+    g = Mapper(MapperConfig()).graph
+    for _ in range(2):
+        g.update([FactorSpec('pose_prior', (keys[0],), {'T': np.eye(4).tolist(),
+                                                        'sigmas': [0.1] * 6})],
+                 {keys[0]: gtsam.Pose3()})
+        g.flush()
+        assert g._theta_view.size() == g.isam.getLinearizationPoint().size() == 1
+        assert g._theta_view.exists(keys[0])
+        g.rebuild()
+
+
 def test_covariance_conversion_matches_sampling():
     """Body [rot, trans] marginal -> ROS (x, y, z, rx, ry, rz) in the map frame."""
     rng = np.random.default_rng(1)
@@ -563,3 +599,10 @@ def test_deferred_global_updates_match_plain_isam2():
     common = [i for i in set(a) & set(b) if a[i].mode == b[i].mode == 'registered']
     ratios = [np.trace(b[i].cov6[:3, :3]) / np.trace(a[i].cov6[:3, :3]) for i in common]
     assert len(common) >= 0.8 * len(prob.images) and 0.67 < np.median(ratios) < 1.5
+    # after the global update every pose's marginal came from one joint pass: iSAM2's numbers
+    keys = [ga.pose_key(deferred.images[i].slot) for i in common]
+    joint = [g.joint_pose_marginal(k) for k in keys]
+    assert all(j is not None for j in joint)
+    for k, j in zip(keys, joint):
+        m = g.marginal(k)
+        assert np.allclose(j, m, rtol=1e-6, atol=1e-9 * np.abs(m).max())

@@ -92,6 +92,19 @@ def isam2(relinearize_threshold: float, relinearize_skip: int,
     return gtsam.ISAM2(params)
 
 
+def linearization_point_view(isam: gtsam.ISAM2) -> gtsam.Values:
+    """Return a live Python view of iSAM2's linearization point; hold it while iSAM2 is used.
+
+    A CustomFactor's Python function receives the Values it is evaluated at through pybind11,
+    which copies a C++ object unknown to Python but passes the existing Python object where
+    one wraps it. iSAM2 linearizes at its own linearization point, so without a live view
+    every CustomFactor linearization copied every variable of the map: the cost of an update
+    grew with (prior factors) x (variables). Measured on a 200-image map (92k factors): a
+    fresh iSAM2 update took 3.2 s without the view and 0.58 s with it.
+    """
+    return isam.getLinearizationPoint()
+
+
 def gaussian(sigmas: Sequence[float]) -> gtsam.noiseModel.Base:
     """Diagonal noise model."""
     return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
@@ -188,11 +201,70 @@ def value_of(vals: gtsam.Values, key: int):
     return np.asarray(vals.atPoint3(key))
 
 
-def batch_lm(g: gtsam.NonlinearFactorGraph, init: gtsam.Values, max_iterations: int):
-    """Full Levenberg-Marquardt refinement; returns the optimized Values."""
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    return gtsam.LevenbergMarquardtOptimizer(g, init, params).optimize()
+def batch_lm(g: gtsam.NonlinearFactorGraph, init: gtsam.Values, max_iterations: int,
+             relative_tol: float = 1e-5, lambda_initial: float = 1e-5,
+             lambda_max: float = 1e5, info: Optional[dict] = None) -> gtsam.Values:
+    """Levenberg-Marquardt as gtsam does it (lambda x 10 / 10, plain damping); optimized Values.
+
+    Written out instead of gtsam.LevenbergMarquardtOptimizer because that optimizer keeps its
+    Values in C++, so each CustomFactor evaluation copies all of them into Python (see
+    :func:`linearization_point_view`); here every Values is a Python object. Raises what
+    gtsam raises. ``info``, when given, receives 'iterations' and 'error'.
+    """
+    x = gtsam.Values(init)
+    err = g.error(x)
+    zero = x.zeroVectors()
+    dims = {k: zero.dim(k) for k in x.keys()}
+    lam = lambda_initial
+    info = {} if info is None else info
+    info.update(iterations=0, error=err)
+    for _ in range(max_iterations):
+        lin = g.linearize(x)
+        while True:
+            damped = lin.clone()
+            for k, d in dims.items():
+                damped.push_back(gtsam.JacobianFactor(k, np.sqrt(lam) * np.eye(d), np.zeros(d),
+                                                      gtsam.noiseModel.Unit.Create(d)))
+            x_new = x.retract(damped.optimize())
+            err_new = g.error(x_new)
+            if err_new <= err:
+                break
+            lam *= 10.0
+            if lam > lambda_max:
+                return x
+        x, done = x_new, err - err_new <= relative_tol * err
+        err, lam = err_new, max(lam / 10.0, 1e-12)
+        info.update(iterations=info['iterations'] + 1, error=err)
+        if done:
+            break
+    return x
+
+
+def pose_marginals(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values,
+                   pose_keys: Sequence[int], other_keys: Sequence[int]) -> Dict[int, np.ndarray]:
+    """Marginal covariances of all ``pose_keys`` at once (Schur complement, one dense inverse).
+
+    The factors are linearized at ``at``, every other variable is eliminated (for SfM the
+    landmarks: independent given the poses), and the dense information matrix left on the
+    poses is inverted; each pose gets its 6x6 block. Equal to iSAM2's marginals when ``at`` is
+    its linearization point, and far cheaper than asking iSAM2 pose by pose once most poses
+    share the root clique. Memory: two (6 x poses)^2 matrices. Raises numpy's LinAlgError
+    when the poses are not constrained (information not positive definite).
+    """
+    lin = factors.linearize(at)
+    if other_keys:
+        order = gtsam.Ordering()
+        for k in other_keys:
+            order.push_back(k)
+        lin = lin.eliminatePartialMultifrontal(order)[1]
+    order = gtsam.Ordering()
+    for k in pose_keys:
+        order.push_back(k)
+    n = 6 * len(pose_keys)
+    chol = np.linalg.cholesky(lin.augmentedHessian(order)[:n, :n])
+    cols = np.linalg.inv(chol).reshape(n, len(pose_keys), 6)  # Sigma = inv(L)^T inv(L)
+    blocks = np.einsum('rpa,rpb->pab', cols, cols)
+    return {int(k): blocks[i] for i, k in enumerate(pose_keys)}
 
 
 def nearby_key(err: Exception) -> Optional[int]:

@@ -117,6 +117,11 @@ class MapperConfig:
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')
+    joint_marginals_max_poses: int = _f(1000, 'with deferred updates: the marginals of all '
+                                              'poses in one pass after each global update, up '
+                                              'to this many poses (two dense (6 n)^2 '
+                                              'matrices; beyond it, or 0: iSAM2 pose by pose, '
+                                              'refreshed as below)', 0)
     covariance_refresh_per_step: int = _f(2, 'cached marginals recomputed per step besides '
                                              'new poses: stale ones (touched by new factors) '
                                              'first, then the oldest', 0)

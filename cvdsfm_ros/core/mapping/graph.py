@@ -125,6 +125,7 @@ class Graph:
         self.num_far_relinearized = 0
         self.held = False  # some variable was held at a stale linearization point
         self.num_held = 0  # keys held, summed over updates
+        self.version = 0  # counts iSAM2 changes (updates, rebuilds)
         self.isam = ga.isam2(*self._relin)
         self.specs: Dict[int, FactorSpec] = {}
         self.slot_of: Dict[int, int] = {}  # spec id -> iSAM2 factor index
@@ -144,6 +145,20 @@ class Graph:
         self._remove_keys: Set[int] = set()
         self._local_cov: Dict[int, np.ndarray] = {}  # deferred pose -> cov given the map
         self.num_flushes = 0
+        self.dense_marginals_max_poses = 0  # > 0: all pose marginals in one pass up to this
+        self._dense: Tuple[int, Optional[Dict[int, np.ndarray]]] = (-1, None)
+
+    @property
+    def isam(self) -> gtsam.ISAM2:
+        """The iSAM2 instance (replaced by :meth:`rebuild`)."""
+        return self._isam
+
+    @isam.setter
+    def isam(self, isam: gtsam.ISAM2) -> None:
+        self._isam = isam
+        self.version += 1
+        # keeps CustomFactor linearizations from copying all variables (see the adapter)
+        self._theta_view = ga.linearization_point_view(isam)
 
     # ---- queries
     def has(self, key: int) -> bool:
@@ -187,6 +202,22 @@ class Graph:
                     votes[o.keys[0]] = votes.get(o.keys[0], 0) + 1
         return max(votes, key=lambda k: (votes[k], -k)) if votes else None
 
+    def joint_pose_marginal(self, key: int) -> Optional[np.ndarray]:
+        """Marginal of a pose in iSAM2 from one pass over all poses (None where not available).
+
+        With ``dense_marginals_max_poses`` set and at most that many poses in iSAM2, the first
+        call after iSAM2 changed computes every pose's marginal at once
+        (:func:`ga.pose_marginals` at iSAM2's linearization point: the numbers iSAM2 gives);
+        later calls read them. With deferred updates iSAM2 changes once per global update,
+        while asking it pose by pose costs more and more as the map grows (at 500 images
+        tens of ms a pose, most poses sharing the root clique).
+        """
+        if self.dense_marginals_max_poses <= 0 or key in self._deferred_keys or \
+                not ga.is_pose_key(key):
+            return None
+        dense = self._dense_marginals()
+        return None if dense is None else dense.get(key)
+
     def marginal(self, key: int) -> Optional[np.ndarray]:
         """Marginal covariance of a variable in iSAM2, None when GTSAM cannot give it."""
         if key in self._deferred_keys:
@@ -196,6 +227,22 @@ class Graph:
         except ga.GTSAM_ERRORS as e:
             LOG.warning('marginal of %s failed: %s', ga.key_name(key), e)
             return None
+
+    def _dense_marginals(self) -> Optional[Dict[int, np.ndarray]]:
+        if self._dense[0] == self.version:
+            return self._dense[1]
+        theta = self._theta_view
+        keys = [int(k) for k in theta.keys()]
+        poses = [k for k in keys if ga.is_pose_key(k)]
+        out = None
+        if 0 < len(poses) <= self.dense_marginals_max_poses:
+            try:
+                out = ga.pose_marginals(self.isam.getFactorsUnsafe(), theta, poses,
+                                        [k for k in keys if not ga.is_pose_key(k)])
+            except (np.linalg.LinAlgError, *ga.GTSAM_ERRORS) as e:
+                LOG.warning('joint pose marginals failed (%s); asking iSAM2 pose by pose', e)
+        self._dense = (self.version, out)
+        return out
 
     def num_proj_of(self, key: int) -> int:
         """Return the number of projection factors on a pose key."""
@@ -327,6 +374,7 @@ class Graph:
         vals = {k: ga.value_of(self.estimate, k) for k in self._deferred_keys}
         local = used | self._remove_keys
         try:
+            self.version += 1
             res = self.isam.update(ga.graph(self.builder.build(self.specs[i]) for i in ids),
                                    ga.values(vals), self._remove_slots,
                                    self._constraints(vals), self._hold(local))
@@ -360,6 +408,7 @@ class Graph:
         local = {k for s in new_specs for k in s.keys}
         local.update(k for i in remove_ids for k in self.specs[i].keys)
         self.touched |= local
+        self.version += 1
         res = self.isam.update(ga.graph(factors), ga.values(new_values), slots,
                                self._constraints(new_values), self._hold(local))
         self._apply_removals(remove_ids)
@@ -458,6 +507,7 @@ class Graph:
         if n <= 0:
             return
         for _ in range(n):
+            self.version += 1
             try:
                 if local is None:
                     self.isam.update()

@@ -123,6 +123,8 @@ class Mapper:
                            c.relinearize_translation_m or None)
         self.graph.pose_last = c.landmarks_before_poses
         self.graph.defer = c.global_update_fraction > 0
+        self.graph.dense_marginals_max_poses = c.joint_marginals_max_poses if self.graph.defer \
+            else 0
         self.tracks = Tracks()
         self.images: Dict[Hashable, _Img] = {}
         self.by_idx: List[_Img] = []
@@ -454,6 +456,7 @@ class Mapper:
         flushed = self.graph.flush(self.cfg.global_update_post_updates)
         self._sync_if_rebuilt()
         if flushed:
+            self._filter_all_landmarks()
             # the map moved: images that failed against the old one get another try, and
             # landmarks that only now reproject together (e.g. two pieces) can merge
             for img in self.by_idx:
@@ -1023,17 +1026,34 @@ class Mapper:
     def _filter_landmarks(self, key: int) -> None:
         """Drop observations of landmarks seen by pose ``key`` with a large reprojection error.
 
+        Checked: every observation of those landmarks, or with deferred global updates only
+        the ones the local refinement moved (this pose's, and all of its new landmarks'; the
+        rest were checked after the last global update and have not moved since).
+        """
+        g = self.graph
+        sids = []
+        for sid in g.specs_of(key):
+            s = g.specs[sid]
+            if s.kind != 'proj':
+                continue
+            if g.defer and not g.is_deferred(s.keys[1]):
+                sids.append(sid)
+            else:
+                sids += [i for i in g.specs_of(s.keys[1]) if g.specs[i].kind == 'proj']
+        self._filter_observations(sids)
+
+    def _filter_all_landmarks(self) -> None:
+        """Check every observation (after a global update moved the whole map)."""
+        self._filter_observations([i for i, s in self.graph.specs.items() if s.kind == 'proj'])
+
+    def _filter_observations(self, sids: List[int]) -> None:
+        """Drop those of the projection specs ``sids`` with a large reprojection error.
+
         A pose keeps at least ``min_pnp_inliers // 2`` observations; a landmark left with fewer
         than two observations is retired (its factors replaced by a weak point prior).
         """
         c = self.cfg
         bad: Dict[int, List[int]] = {}  # lm -> bad spec ids
-        sids = []
-        for sid in self.graph.specs_of(key):
-            s = self.graph.specs[sid]
-            if s.kind == 'proj':
-                sids += [i for i in self.graph.specs_of(s.keys[1])
-                         if self.graph.specs[i].kind == 'proj']
         errs = self._reproj_errors(sids)
         for sid, e in zip(sids, errs):
             if e > c.max_reproj_px:
@@ -1074,17 +1094,17 @@ class Mapper:
         if not sids:
             return np.zeros(0)
         specs = [self.graph.specs[i] for i in sids]
-        pose_cache: Dict[int, np.ndarray] = {}
-        Ts = []
-        for s in specs:
-            k = s.keys[0]
-            if k not in pose_cache:
-                pose_cache[k] = self.graph.pose(k)
-            Ts.append(pose_cache[k])
-        T = np.stack(Ts)
-        X = np.stack([self.graph.point(s.keys[1]) for s in specs])
-        K = np.stack([self._K(self.by_idx[s.data['img']]) for s in specs])
-        uv = np.array([s.data['uv'] for s in specs])
+        pkeys = sorted({s.keys[0] for s in specs})
+        lkeys = sorted({s.keys[1] for s in specs})
+        imgs = sorted({s.data['img'] for s in specs})
+        prow = {k: r for r, k in enumerate(pkeys)}
+        lrow = {k: r for r, k in enumerate(lkeys)}
+        irow = {k: r for r, k in enumerate(imgs)}
+        T = np.stack([self.graph.pose(k) for k in pkeys])[[prow[s.keys[0]] for s in specs]]
+        X = np.stack([self.graph.point(k) for k in lkeys])[[lrow[s.keys[1]] for s in specs]]
+        K = np.stack([self._K(self.by_idx[i]) for i in imgs])[[irow[s.data['img']]
+                                                               for s in specs]]
+        uv = np.array([s.data['uv'] for s in specs], dtype=float).reshape(-1, 2)
         Xc = np.einsum('nji,nj->ni', T[:, :3, :3], X - T[:, :3, 3])
         z = Xc[:, 2]
         with np.errstate(divide='ignore', invalid='ignore'):
@@ -1205,9 +1225,12 @@ class Mapper:
         iSAM2 that shares most landmarks with it: ``Ad C_ref Ad^T + C_local``, Ad the adjoint of
         the inverse relative pose (first-order, the map moving rigidly with that pose).
         """
+        g = self.graph
+        joint = g.joint_pose_marginal(key)
+        if joint is not None:
+            return joint
         if key in self._cov_cache:
             return self._cov_cache[key]
-        g = self.graph
         if not g.is_deferred(key):
             self._cov_cache[key] = g.marginal(key)
             return self._cov_cache[key]
