@@ -3,14 +3,14 @@
 Synthetic correspondences (no rendering), from test/test_mapping.make_problem: ground cameras
 at 2 m along a loop, drones at 40-80 m, 0.5 px noise, priors with 1 m / 2 deg noise.
 
-    python bench/mapper.py                     # sizes 50 200 500 (~10 min, 2 shared cores)
-    python bench/mapper.py --sizes 50 100 200  # what was measured here (~5 min, 2 shared cores)
+    python bench/mapper.py                     # sizes 50 200 500 (~7 min, 2 shared cores)
+    python bench/mapper.py --sizes 50 100 200  # a shorter run
     python bench/mapper.py --sizes 50 --set far_relinearize_factor=0  # plain iSAM2 relin.
     python bench/mapper.py --set global_update_fraction=0  # iSAM2 updated after every image
 
 The step() time is averaged over the last max(10, size / 5) images: with deferred global
-updates (the default) that window holds two of them, so the mean is the amortized cost per
-image; the median is the latency of a typical image.
+updates (the default) that window holds about four of them, so the mean is the amortized
+cost per image; the median is the latency of a typical image.
 
 ``--set`` overrides MapperConfig fields (the timing world and the accuracy table use them).
 """
@@ -88,7 +88,7 @@ def timing(sizes, n_points: int, seed: int, overrides: Optional[dict] = None) ->
         n_reg = m.status()['registered']
         if todo and n_reg >= todo[0]:
             size = todo.pop(0)
-            # the window spans at least two deferred global updates at the default fraction
+            # the window spans several deferred global updates at the default fraction (printed)
             n_win = max(10, size // 5)
             window = np.array(times[-n_win:])
             bt, iters, nf = batch_time(m)

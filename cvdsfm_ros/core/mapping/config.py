@@ -105,12 +105,12 @@ class MapperConfig:
     far_relinearize_translation_m: float = _f(1.0, 'local relinearization: translation delta '
                                                    'that releases a held pose or landmark',
                                               0.0)
-    global_update_fraction: float = _f(0.1, 'deferred iSAM2 updates: a registered image is '
-                                            'refined locally (its pose and new landmarks, the '
-                                            'map held) and the factors of new images go to '
-                                            'iSAM2 together once they reach this fraction of '
-                                            'the images in it, or at an idle step (0 = every '
-                                            'image at once, plain iSAM2)', 0.0, 10.0)
+    global_update_fraction: float = _f(0.05, 'deferred iSAM2 updates: a registered image is '
+                                             'refined locally (its pose and new landmarks, the '
+                                             'map held) and the factors of new images go to '
+                                             'iSAM2 together once they reach this fraction of '
+                                             'the images in it, or at an idle step (0 = every '
+                                             'image at once, plain iSAM2)', 0.0, 10.0)
     local_refine_iterations: int = _f(5, 'LM iterations of that local refinement', 1)
     global_update_post_updates: int = _f(1, 'extra iSAM2 update() calls after a global update '
                                             '(the new variables arrive locally refined)', 0)

@@ -1043,14 +1043,23 @@ class Mapper:
         self._filter_observations(sids)
 
     def _filter_all_landmarks(self) -> None:
-        """Check every observation (after a global update moved the whole map)."""
-        self._filter_observations([i for i, s in self.graph.specs.items() if s.kind == 'proj'])
+        """Check every observation (after a global update moved the whole map).
 
-    def _filter_observations(self, sids: List[int]) -> None:
+        The errors of the observations kept give the status's mean reprojection error.
+        """
+        sids = [i for i, s in self.graph.specs.items() if s.kind == 'proj']
+        errs, removed = self._filter_observations(sids)
+        kept = np.array([e for i, e in zip(sids, errs) if i not in removed])
+        kept = kept[np.isfinite(kept)]
+        self._reproj_cache = (self._reproj_state(), float(np.mean(kept)) if len(kept)
+                              else float('nan'))
+
+    def _filter_observations(self, sids: List[int]) -> Tuple[np.ndarray, Set[int]]:
         """Drop those of the projection specs ``sids`` with a large reprojection error.
 
         A pose keeps at least ``min_pnp_inliers // 2`` observations; a landmark left with fewer
         than two observations is retired (its factors replaced by a weak point prior).
+        Returns the errors of ``sids`` and the spec ids removed.
         """
         c = self.cfg
         bad: Dict[int, List[int]] = {}  # lm -> bad spec ids
@@ -1059,7 +1068,7 @@ class Mapper:
             if e > c.max_reproj_px:
                 bad.setdefault(self.graph.specs[sid].data['lm'], []).append(sid)
         if not bad:
-            return
+            return errs, set()
         n_pose: Dict[int, int] = {}
         add, remove = [], []
         keep_min = max(c.min_pnp_inliers // 2, 3)
@@ -1085,6 +1094,7 @@ class Mapper:
                 self._lm_table.pop(lm, None)
         if remove:
             self._commit(add, {}, sorted(set(remove)), post=False)
+        return errs, set(remove)
 
     def _num_proj(self, pkey: int) -> int:
         return self.graph.num_proj_of(pkey)
@@ -1286,10 +1296,19 @@ class Mapper:
         """Landmark id -> {image index: keypoint index}."""
         return self._lm_table
 
+    def _reproj_state(self) -> tuple:
+        g = self.graph
+        if g.defer:
+            return (g.num_flushes, g.num_rebuilds)
+        return (self._steps, len(g.specs), g.num_rebuilds, g.num_flushes)
+
     def mean_reprojection_px(self) -> float:
-        """Mean reprojection error over all observations (px), computed once per step."""
-        state = (self._steps, len(self.graph.specs), self.graph.num_rebuilds,
-                 self.graph.num_flushes)
+        """Mean reprojection error over all observations (px).
+
+        Computed once per step, or with deferred updates once per global update (by the
+        check of every observation that follows it; a pass over every observation).
+        """
+        state = self._reproj_state()
         if self._reproj_cache is not None and self._reproj_cache[0] == state:
             return self._reproj_cache[1]
         errs = self._reproj_errors([i for i, s in self.graph.specs.items() if s.kind == 'proj'])
