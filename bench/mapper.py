@@ -137,15 +137,10 @@ def accuracy(seed: int, overrides: Optional[dict] = None) -> list:
 
 def _overrides(items) -> dict:
     """Parse FIELD=VALUE strings into typed MapperConfig values."""
-    defaults = MapperConfig()
-    out = {}
-    for item in items:
-        key, _, text = item.partition('=')
-        if not hasattr(defaults, key):
-            raise SystemExit(f'--set: MapperConfig has no field {key!r}')
-        kind = type(getattr(defaults, key))
-        out[key] = text.lower() in ('1', 'true', 'yes') if kind is bool else kind(text)
-    return out
+    try:
+        return cfgmod.parse_overrides(items, {'mapper': MapperConfig})['mapper']
+    except cfgmod.ConfigError as e:
+        raise SystemExit(f'--set: {e}') from None
 
 
 def main(argv=None) -> int:

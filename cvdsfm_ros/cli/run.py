@@ -45,7 +45,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-prior', action='store_true',
                         help='no cross-view prior (the paper\'s Variant A)')
     add_input_arguments(parser)
+    parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
+                        help='override a setting (repeatable); sections: '
+                        + ', '.join(sorted(OVERRIDE_SECTIONS))
+                        + ', e.g. mapper.global_update_fraction=0')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+OVERRIDE_SECTIONS = ('mapper', 'features', 'pairs')
+
+
+def component_configs(items) -> dict:
+    """Build the mapper, feature and pair configs from ``--set`` items (CliError when bad)."""
+    from cvdsfm_ros.core import config as cfgmod
+    from cvdsfm_ros.core.features import FeatureConfig
+    from cvdsfm_ros.core.features.config import PairConfig
+    from cvdsfm_ros.core.mapping import MapperConfig
+    classes = {'mapper': MapperConfig, 'features': FeatureConfig, 'pairs': PairConfig}
+    try:
+        values = cfgmod.parse_overrides(items, classes)
+        return {name: cls(**values[name]) for name, cls in classes.items()}
+    except cfgmod.ConfigError as e:
+        raise CliError(f'--set: {e}') from None
 
 
 def _gps_source(args: argparse.Namespace):
@@ -82,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
+    configs = component_configs(args.set)
     ds, frames, gps_text = load_input(args)
     cfg = PipelineConfig(features=args.features, use_crossview_prior=not args.no_prior,
                          use_gps=not args.no_gps)
@@ -89,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
     if raster is None and not args.no_prior:
         print('cvdsfm run: warning: the dataset has no satellite raster: no cross-view priors',
               file=sys.stderr)
-    pipe = LocalizationPipeline(ds.frame, raster, cfg)
+    pipe = LocalizationPipeline(ds.frame, raster, cfg, feature_config=configs['features'],
+                                pair_config=configs['pairs'], mapper_config=configs['mapper'])
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     for f in tqdm(frames, desc='cvdsfm run', unit='img', file=sys.stderr,
@@ -143,7 +166,8 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
         reproj = float('nan')
     report = evaluate(estimates, ds, reprojection_px=reproj if np.isfinite(reproj) else None)
     meta = {'method': 'cvdsfm' + (' (Variant A: no cross-view prior)' if args.no_prior else ''),
-            'features': args.features, 'gps_input': gps_text, 'images': len(frames),
+            'features': args.features, 'settings': list(args.set), 'gps_input': gps_text,
+            'images': len(frames),
             'runtime_s': round(seconds, 1),
             'seconds_per_image': {k: float(np.median(v)) if v else None
                                   for k, v in pipe.timings_s.items()}}
@@ -153,6 +177,8 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
     md = report.to_markdown()
     md += (f'\nmethod: {meta["method"]}; features: {args.features}; GPS input: {gps_text}; '
            f'runtime {seconds:.1f} s for {len(frames)} images\n')
+    if args.set:
+        md += f'settings: {", ".join(args.set)}\n'
     (out / 'report.md').write_text(md)
     plot_top_view(report, ds, out / 'top_view.png', title=f'{ds.name}: {meta["method"]}')
     print(md, end='')

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import typing
 from pathlib import Path
-from typing import Any, Dict, Mapping, Type, TypeVar
+from typing import Any, Dict, Iterable, Mapping, Type, TypeVar
 
 import yaml
 
@@ -112,3 +112,29 @@ def load_yaml_section(path: Path | str, node_name: str) -> Dict[str, Any]:
         raise ConfigError(f'cannot read parameter file {path}: {e}') from None
     section = doc.get(node_name) or doc.get('/' + node_name) or doc.get('/**') or {}
     return dict(section.get('ros__parameters', {}))
+
+
+def parse_overrides(items: Iterable[str], sections: Mapping[str, type]) -> Dict[str, Dict]:
+    """Parse ``SECTION.FIELD=VALUE`` strings into validated values per section.
+
+    ``sections`` maps a section name to its config class; a value is read as YAML (``0.1``,
+    ``true``, ``[1, 2]``, a string) and checked like a parameter file's. With a single section
+    the ``SECTION.`` prefix may be left out. Raises ConfigError naming the bad item.
+    """
+    out: Dict[str, Dict] = {name: {} for name in sections}
+    for item in items:
+        key, eq, text = item.partition('=')
+        if not eq or not key:
+            raise ConfigError(f'{item!r}: expected SECTION.FIELD=VALUE')
+        section, dot, name = key.rpartition('.')
+        if not dot and len(sections) == 1:
+            section = next(iter(sections))
+        if section not in sections:
+            raise ConfigError(f'{item!r}: unknown section {section!r}; known: {sorted(sections)}')
+        try:
+            value = yaml.safe_load(text) if text else ''
+        except yaml.YAMLError as e:
+            raise ConfigError(f'{item!r}: {e}') from None
+        cls = sections[section]
+        out[section][name] = validate_value(cls, name, value)
+    return out
