@@ -473,9 +473,17 @@ class Mapper:
             del self._cov_cache[k]
 
     def _register_all(self, res: StepResult) -> None:
+        """Register images one by one; a global update falls due between two of them.
+
+        Flushing as soon as it is due (not at the end of the step) lets the next PnP see the
+        optimized map: in a small map (under 1 / global_update_fraction images) every
+        registration is followed by one, as with iSAM2 updated after every image.
+        """
         for _ in range(self.cfg.max_registrations_per_step - len(res.registered)):
             if not self._register_next(res):
                 break
+            if self._global_update_due():
+                self._flush()
 
     def _mark_stale_covariances(self) -> None:
         """Mark the marginals of poses that factors touched as stale (drop all on a rebuild)."""
