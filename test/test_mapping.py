@@ -630,3 +630,12 @@ def test_setting_overrides_are_typed_and_checked(capsys):
     # the CLI stops before loading anything, naming the setting
     assert main(['run', 'no_such_world', '--out', 'unused', '--set', 'mapper.nope=1']) == 2
     assert 'nope' in capsys.readouterr().err
+
+
+def test_lower_triangular_inverse_by_blocks():
+    """The blocked triangular inverse behind the joint pose marginals equals numpy's inverse."""
+    rng = np.random.default_rng(3)
+    for n, leaf in [(7, 384), (500, 64), (997, 100)]:
+        low = np.tril(rng.normal(size=(n, n))) / np.sqrt(n) + 2 * np.eye(n)
+        inv = ga.lower_triangular_inverse(low, leaf)
+        assert np.allclose(inv, np.tril(inv)) and np.allclose(inv, np.linalg.inv(low))
