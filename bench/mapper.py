@@ -138,7 +138,7 @@ def accuracy(seed: int, overrides: Optional[dict] = None) -> list:
 def _overrides(items) -> dict:
     """Parse FIELD=VALUE strings into typed MapperConfig values."""
     try:
-        return cfgmod.parse_overrides(items, {'mapper': MapperConfig})['mapper']
+        return cfgmod.parse_overrides(items, {'mapping': MapperConfig})['mapping']
     except cfgmod.ConfigError as e:
         raise SystemExit(f'--set: {e}') from None
 

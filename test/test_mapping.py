@@ -613,22 +613,22 @@ def test_setting_overrides_are_typed_and_checked(capsys):
     from cvdsfm_ros.cli import main
     from cvdsfm_ros.core.config import ConfigError, parse_overrides
     from cvdsfm_ros.core.features.config import PairConfig
-    sections = {'mapper': MapperConfig, 'pairs': PairConfig}
-    out = parse_overrides(['mapper.global_update_fraction=0', 'mapper.merge_landmarks=false',
-                           'mapper.min_pnp_inliers=30'], sections)
+    sections = {'mapping': MapperConfig, 'pairs': PairConfig}
+    out = parse_overrides(['mapping.global_update_fraction=0', 'mapping.merge_landmarks=false',
+                           'mapping.min_pnp_inliers=30'], sections)
     assert out['pairs'] == {}
-    cfg = MapperConfig(**out['mapper'])
+    cfg = MapperConfig(**out['mapping'])
     assert cfg.global_update_fraction == 0.0 and isinstance(cfg.global_update_fraction, float)
     assert cfg.merge_landmarks is False and cfg.min_pnp_inliers == 30
-    assert parse_overrides(['huber_k=2'], {'mapper': MapperConfig})['mapper'] == {'huber_k': 2.0}
-    for bad, word in [('mapper.nope=1', 'nope'), ('mapper.min_pnp_inliers=2.5', 'integer'),
-                      ('mapper.global_update_fraction=-1', 'outside'),
-                      ('mapper.merge_landmarks=maybe', 'true or false'),
-                      ('matcher.x=1', 'unknown section'), ('mapper.huber_k', 'expected')]:
+    assert parse_overrides(['huber_k=2'], {'mapping': MapperConfig})['mapping'] == {'huber_k': 2.0}
+    for bad, word in [('mapping.nope=1', 'nope'), ('mapping.min_pnp_inliers=2.5', 'integer'),
+                      ('mapping.global_update_fraction=-1', 'outside'),
+                      ('mapping.merge_landmarks=maybe', 'true or false'),
+                      ('matcher.x=1', 'unknown section'), ('mapping.huber_k', 'expected')]:
         with pytest.raises(ConfigError, match=word):
             parse_overrides([bad], sections)
     # the CLI stops before loading anything, naming the setting
-    assert main(['run', 'no_such_world', '--out', 'unused', '--set', 'mapper.nope=1']) == 2
+    assert main(['run', 'no_such_world', '--out', 'unused', '--set', 'mapping.nope=1']) == 2
     assert 'nope' in capsys.readouterr().err
 
 

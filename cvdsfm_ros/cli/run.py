@@ -48,11 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
                         help='override a setting (repeatable); sections: '
                         + ', '.join(sorted(OVERRIDE_SECTIONS))
-                        + ', e.g. mapper.global_update_fraction=0')
+                        + ', e.g. mapping.global_update_fraction=0')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
-OVERRIDE_SECTIONS = ('mapper', 'features', 'pairs')
+OVERRIDE_SECTIONS = ('mapping', 'features', 'pairs')
 
 
 def component_configs(items) -> dict:
@@ -61,7 +61,7 @@ def component_configs(items) -> dict:
     from cvdsfm_ros.core.features import FeatureConfig
     from cvdsfm_ros.core.features.config import PairConfig
     from cvdsfm_ros.core.mapping import MapperConfig
-    classes = {'mapper': MapperConfig, 'features': FeatureConfig, 'pairs': PairConfig}
+    classes = {'mapping': MapperConfig, 'features': FeatureConfig, 'pairs': PairConfig}
     try:
         values = cfgmod.parse_overrides(items, classes)
         return {name: cls(**values[name]) for name, cls in classes.items()}
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         print('cvdsfm run: warning: the dataset has no satellite raster: no cross-view priors',
               file=sys.stderr)
     pipe = LocalizationPipeline(ds.frame, raster, cfg, feature_config=configs['features'],
-                                pair_config=configs['pairs'], mapper_config=configs['mapper'])
+                                pair_config=configs['pairs'], mapper_config=configs['mapping'])
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     for f in tqdm(frames, desc='cvdsfm run', unit='img', file=sys.stderr,
