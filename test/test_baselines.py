@@ -158,6 +158,10 @@ def test_cli_missing_dataset_fails_with_one_line(tmp_path, capsys):
     rc = main(['compare', str(tmp_path / 'nope'), '--out', str(tmp_path / 'o')])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1 and 'error' in err[0]
+    rc = main(['compare', str(tmp_path / 'nope'), '--out', str(tmp_path / 'o'),
+               '--set', 'mapping.nope=1'])  # a bad setting is named before anything runs
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and len(err) == 1 and 'nope' in err[0] and 'MapperConfig' in err[0]
 
 
 @pytest.mark.slow
@@ -165,9 +169,13 @@ def test_cli_compare_end_to_end(world, tmp_path, capsys):
     """All four methods on the same images: per-method outputs and the three reports."""
     from cvdsfm_ros.cli import main
     out = tmp_path / 'cmp'
+    setting = 'mapping.global_update_fraction=0.05'  # the default: only the plumbing
     rc = main(['compare', str(world), '--out', str(out), '--features', 'sift+nn',
-               '--max-images', '16', '--no-progress'])
+               '--max-images', '16', '--no-progress', '--set', setting])
     assert rc == 0
+    for method in ('cvdsfm', 'variant_a'):
+        run = json.loads((out / method / 'report.json').read_text())['run']
+        assert run['settings'] == [setting]
     printed = capsys.readouterr().out
     methods = ['cvdsfm', 'variant_a', 'colmap', 'colmap_gps']
     d = json.loads((out / 'report.json').read_text())

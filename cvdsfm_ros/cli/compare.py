@@ -27,7 +27,7 @@ LABELS = {'cvdsfm': 'cvdsfm (ours)', 'variant_a': 'cvdsfm Variant A (no cross-vi
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``cvdsfm compare``."""
-    from cvdsfm_ros.cli.run import add_input_arguments
+    from cvdsfm_ros.cli.run import add_input_arguments, add_settings_argument
     parser.add_argument('dataset', type=Path, help='synthetic world or real set folder')
     parser.add_argument('--out', type=Path, required=True, help='output folder')
     parser.add_argument('--features', default='disk+lightglue',
@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--methods', nargs='+', choices=METHODS, default=list(METHODS),
                         help='methods to run, in this order')
     add_input_arguments(parser)
+    add_settings_argument(parser)
     parser.add_argument('--threads', type=int, default=2, help='COLMAP CPU threads')
     parser.add_argument('--no-progress', action='store_true', help='no progress bars')
 
@@ -51,7 +52,7 @@ def _run_cvdsfm(method: str, args: argparse.Namespace, ds, out: Path):
         dataset=args.dataset, out=out, features=args.features, no_prior=method == 'variant_a',
         no_gps=args.no_gps, gps=args.gps, gps_from_truth=args.gps_from_truth,
         gps_noise=args.gps_noise, gps_sigma=args.gps_sigma, seed=args.seed,
-        max_images=args.max_images, no_progress=args.no_progress)
+        max_images=args.max_images, set=args.set, no_progress=args.no_progress)
     with contextlib.redirect_stdout(sys.stderr):  # stdout carries the comparison table only
         run_cli.run(ns)
     result = json.loads((out / 'report.json').read_text())
@@ -106,9 +107,10 @@ def _evaluate_row(method: str, ds, estimates, reproj, runtime, georef, notes, ou
 
 def run(args: argparse.Namespace) -> int:
     """Run every requested method on the same images and write the comparison."""
-    from cvdsfm_ros.cli.run import load_input
+    from cvdsfm_ros.cli.run import component_configs, load_input
     from cvdsfm_ros.core.baselines import BaselineError
     from cvdsfm_ros.core.report import render_markdown, write_report
+    component_configs(args.set)  # a bad --set stops here, before any method runs
     ds, frames, gps_text = load_input(args)
     ds = dataclasses.replace(ds, frames=frames)  # coverage counts the images used only
     methods = list(dict.fromkeys(args.methods))

@@ -45,11 +45,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-prior', action='store_true',
                         help='no cross-view prior (the paper\'s Variant A)')
     add_input_arguments(parser)
+    add_settings_argument(parser)
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def add_settings_argument(parser: argparse.ArgumentParser) -> None:
+    """Declare ``--set``, shared with ``cvdsfm compare`` (its cvdsfm rows)."""
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
                         help='override a setting (repeatable); sections: '
                         + ', '.join(sorted(OVERRIDE_SECTIONS))
                         + ', e.g. mapping.global_update_fraction=0')
-    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
 OVERRIDE_SECTIONS = ('mapping', 'features', 'pairs')
