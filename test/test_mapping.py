@@ -494,49 +494,29 @@ def test_disconnected_streams_grow_separate_pieces_in_the_geo_frame():
 def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
     """A prior 15 m off with a 1 m sigma: PnP with many inliers and the GPS overrule it.
 
-    PnP also overrules it, and a GPS that is off as well, where the images it matches agree
-    with their own priors; with both rules off the registration is rejected. PnP alone must
-    not overrule priors where the map around disagrees with them (a map that is itself off
-    would shed its anchors).
+    Without GPS (or with the rule off) the registration is rejected as before; PnP alone must
+    not overrule priors, or a map that is itself off would shed its anchors.
     """
     prob = make_problem(n_ground=20, n_aerial=6, n_points=4000, seed=7)
     k = 12
     p = prob.priors[k]
     p.x_m += 15.0
-    good_gps = prob.T_gt[k][:3, 3] + np.array([0.5, -0.3, 0.2])
-    bad_gps = good_gps + np.array([15.0, 0.0, 0.0])
-    cases = [  # trust_pnp_inliers, trust_map_prior_d2, GPS, registered, GPS left out
-        (100, 0.0, good_gps, True, False), (100, 4.0, bad_gps, True, True),
-        (100, 4.0, None, True, False), (0, 4.0, good_gps, False, False),
-        (100, 0.0, bad_gps, False, False)]
-    for trust, trust_map, gps, want_registered, gps_out in cases:
-        p.gps_enu_m = gps
-        p.gps_sigma_m = None if gps is None else np.full(3, 1.5)
-        m = Mapper(MapperConfig(trust_pnp_inliers=trust, trust_map_prior_d2=trust_map))
+    gps = prob.T_gt[k][:3, 3] + np.array([0.5, -0.3, 0.2])
+    for trust, with_gps, want_registered in ((100, True, True), (0, True, False),
+                                             (100, False, False)):
+        p.gps_enu_m = gps if with_gps else None
+        p.gps_sigma_m = np.full(3, 1.5) if with_gps else None
+        m = Mapper(MapperConfig(trust_pnp_inliers=trust))
         feed(m, prob)
         r = m.poses(with_covariance=False)[k]
-        assert (r.mode == 'registered') == want_registered, (trust, trust_map, r.mode)
-        img = m.images[k]
+        assert (r.mode == 'registered') == want_registered, (trust, r.mode)
         if want_registered:
-            assert img.prior_outlier and img.gps_outlier == gps_out
+            assert m.images[k].prior_outlier
             assert np.linalg.norm(r.T_map_cam[:2, 3] - prob.T_gt[k][:2, 3]) < 1.0
-            kinds = {m.graph.specs[i].kind for i in m.graph.specs_of(m._pose_key(img))}
-            with_gps = gps is not None and not gps_out
-            assert 'xy_yaw' not in kinds and ('trans_prior' in kinds) == with_gps
-            if gps_out:
-                guarded = (m, img)
+            m.save(tmp_path / 'map')  # the flag persists: the prior stays out after a load
+            assert Mapper.load(tmp_path / 'map').images[k].prior_outlier
         else:
             assert m.status()['rejected'] >= 1
-    # the map rule's guard: where the matched images disagree with their priors, no overrule
-    m, img = guarded
-    m.save(tmp_path / 'map')  # the outlier flags persist with the map
-    loaded = Mapper.load(tmp_path / 'map').images[k]
-    assert loaded.prior_outlier and loaded.gps_outlier
-    assert m._map_agrees_around(img)
-    for o in m.tracks.neighbors[img.idx]:
-        if m.by_idx[o].prior is not None:
-            m.by_idx[o].prior.x_m += 10.0
-    assert not m._map_agrees_around(img)
 
 
 def test_duplicate_landmarks_merge_where_pieces_meet():

@@ -39,11 +39,6 @@ class MapperConfig:
     trust_pnp_inliers: int = _f(100, 'a PnP pose with this many inliers that agrees with the '
                                      'image GPS registers even when the cross-view prior '
                                      'disagrees; that prior is left out (0 = never)', 0)
-    trust_map_prior_d2: float = _f(4.0, 'a PnP pose with trust_pnp_inliers inliers also '
-                                        'registers against its prior and GPS (both then left '
-                                        'out) where the images it matches agree with their '
-                                        'priors: median squared Mahalanobis distance of up to 8 '
-                                        '(at least 3) of them at most this (0 = never)', 0.0)
     retry_after_registrations: int = _f(5, 'retry a failed image after this many new '
                                            'registrations (or 20% more correspondences)', 1)
     nbv_num_candidates: int = _f(3, 'candidates per step for which PnP (and Unc) is computed',

@@ -106,7 +106,6 @@ class _Img:
     failed_at: int = 0  # correspondences at the last failed PnP
     failed_reg: int = 0  # registrations in the map at the last failure
     prior_outlier: bool = False  # x/y/yaw prior overruled by a strongly supported PnP pose
-    gps_outlier: bool = False  # the GPS too (overruled by PnP where the map agrees)
 
 
 class Mapper:
@@ -367,7 +366,7 @@ class Mapper:
             cov = p.covariance / (c.lambda_t * w)
             specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
                                                        'cov': cov.tolist()}))
-        if p.gps_enu_m is not None and p.gps_sigma_m is not None and not img.gps_outlier:
+        if p.gps_enu_m is not None and p.gps_sigma_m is not None:
             sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))
             specs.append(FactorSpec('trans_prior', (key,),
                                     {'xyz': np.asarray(p.gps_enu_m, float).tolist(),
@@ -836,56 +835,27 @@ class Mapper:
 
     def _prior_agrees(self, img: _Img, T: np.ndarray, n_inliers: int,  # noqa: N803
                       res: StepResult) -> bool:
-        """Gate a PnP pose by the image's prior; PnP with the GPS or the map overrules it.
+        """Gate a PnP pose by the image's prior; PnP and GPS together overrule it.
 
-        A pose with ``trust_pnp_inliers`` inliers or more registers against its prior when it
-        agrees with the image's GPS (the x/y/yaw prior, then the outlier, is left out) or when
-        the registered images it matches agree with their own priors (``trust_map_prior_d2``;
-        the prior and the GPS, both outliers then, are left out); otherwise the registration
-        is rejected. (PnP alone does not overrule: where the map itself is off, every prior
-        would disagree and the map would lose its anchor.)
+        A pose with ``trust_pnp_inliers`` inliers or more that agrees with the image's GPS
+        registers, and its x/y/yaw prior (then the outlier) is left out; otherwise the
+        registration is rejected. (PnP alone does not overrule: where the map itself is off,
+        every prior would disagree and the map would lose its anchor.)
         """
         d2 = self._prior_d2(img, T)
         if d2 <= self.cfg.max_prior_mahalanobis_sq:
             return True
-        strong = self.cfg.trust_pnp_inliers and n_inliers >= self.cfg.trust_pnp_inliers
-        if strong and self._gps_agrees(img.prior, T):
+        if self.cfg.trust_pnp_inliers and n_inliers >= self.cfg.trust_pnp_inliers and \
+                self._gps_agrees(img.prior, T):
             LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
                      'prior left out', img.obs.image_id, n_inliers, d2)
             img.prior_outlier = True
-            return True
-        if strong and self._map_agrees_around(img):
-            LOG.info('image %s: prior and GPS disagree with a PnP pose of %d inliers (d^2 = '
-                     '%.1f) where the map agrees with its priors; both left out',
-                     img.obs.image_id, n_inliers, d2)
-            img.prior_outlier = True
-            img.gps_outlier = img.prior.gps_enu_m is not None
             return True
         LOG.info('image %s: PnP pose of %d inliers disagrees with the prior (d^2 = %.1f); '
                  'rejected', img.obs.image_id, n_inliers, d2)
         self.num_rejected += 1
         res.rejected.append(img.obs.image_id)
         return False
-
-    def _map_agrees_around(self, img: _Img, most: int = 8, least: int = 3) -> bool:
-        """Whether the registered images img shares most matches with agree with their priors.
-
-        True when at least ``least`` of them hold a prior and the median squared Mahalanobis
-        distance of the ``most`` best matched of those to their priors is at most
-        ``trust_map_prior_d2`` (3 DoF: a consistent map gives a median about 2.4).
-        """
-        lim = self.cfg.trust_map_prior_d2
-        if lim <= 0 or not self.geo:
-            return False
-        nbs = sorted(self.tracks.neighbors.get(img.idx, {}).items(), key=lambda x: (-x[1], x[0]))
-        d2 = []
-        for o, _ in nbs:
-            nb = self.by_idx[o]
-            if nb.state == REGISTERED and nb.prior is not None and not nb.prior_outlier:
-                d2.append(self._prior_d2(nb, self._current_T(nb)))
-                if len(d2) == most:
-                    break
-        return len(d2) >= least and float(np.median(d2)) <= lim
 
     def _prior_d2(self, img: _Img, T: np.ndarray) -> float:  # noqa: N803
         """Squared Mahalanobis distance of a pose's x/y/yaw to the image's prior (0: none)."""

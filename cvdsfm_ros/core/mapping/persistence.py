@@ -56,8 +56,7 @@ def save(m, directory) -> None:
                        [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
                        'prior': _prior_to_json(img.prior), 'state': img.state,
                        'slot': img.slot, 'n_map_matches': img.n_map_matches,
-                       'steps_waited': img.steps_waited, 'prior_outlier': img.prior_outlier,
-                       'gps_outlier': img.gps_outlier})
+                       'steps_waited': img.steps_waited, 'prior_outlier': img.prior_outlier})
     pairs = sorted(m.tracks.pairs)
     for n, (a, b) in enumerate(pairs):
         arrays[f'm_{n}'] = m.tracks.pairs[(a, b)]
@@ -142,7 +141,6 @@ def load(directory, config: Optional[MapperConfig] = None):
         img = _Img(n, o, cam_id, _prior_from_json(im['id'], im['prior']), im['state'],
                    im['slot'], im['n_map_matches'], im['steps_waited'])
         img.prior_outlier = bool(im.get('prior_outlier', False))  # absent in older maps
-        img.gps_outlier = bool(im.get('gps_outlier', False))
         m.images[o.image_id] = img
         m.by_idx.append(img)
         m.tracks.add_image(n, len(o.keypoints))
