@@ -13,12 +13,22 @@ updates (the default) that window holds about four of them, so the mean is the a
 cost per image; the median is the latency of a typical image.
 
 ``--set`` overrides MapperConfig fields (the timing world and the accuracy table use them).
+
+``--world DATASET`` (repeatable) also runs the full system and Variant A on a rendered world or
+a real set, images to poses through ``cvdsfm compare`` (features, cross-view priors, mapper),
+and prints its table: coverage per kind, registered, aligned min / mean / max, absolute
+horizontal median, reprojection error, runtime. For a real set whose GPS is its ground truth
+add ``--gps-noise 3`` (GPS input = truth + 3 m noise, seed 0)::
+
+    python bench/mapper.py --skip-synthetic --world W                      # ~40 min, default
+    python bench/mapper.py --skip-synthetic --world DATA/ci_brighton_small --gps-noise 3
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Optional
@@ -143,6 +153,25 @@ def _overrides(items) -> dict:
         raise SystemExit(f'--set: {e}') from None
 
 
+def world_tables(worlds, features: str, gps_noise_m: Optional[float], items, out_root: Path):
+    """Full system and Variant A on each dataset through ``cvdsfm compare`` (prints tables)."""
+    from cvdsfm_ros.cli import main as cli_main
+    settings = []
+    for item in items:  # bench --set takes bare MapperConfig fields; compare wants sections
+        key = item.partition('=')[0]
+        settings += ['--set', item if '.' in key else 'mapping.' + item]
+    for world in worlds:
+        out = out_root / Path(world).name
+        argv = ['compare', str(world), '--out', str(out), '--methods', 'cvdsfm', 'variant_a',
+                '--features', features, '--no-progress'] + settings
+        if gps_noise_m is not None:
+            argv += ['--gps-from-truth', '--gps-noise', str(gps_noise_m), '--seed', '0']
+        print(f'\n## {world}: full system and Variant A (cvdsfm compare)', flush=True)
+        rc = cli_main(argv)
+        if rc:
+            raise SystemExit(f'cvdsfm compare failed on {world} (exit {rc})')
+
+
 def main(argv=None) -> int:
     """Run the benchmark and print the tables."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -152,8 +181,23 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
                     help='override a MapperConfig field (repeatable)')
+    ap.add_argument('--world', type=Path, action='append', default=[], metavar='DATASET',
+                    help='also run both systems on this synthetic world or real set (repeatable)')
+    ap.add_argument('--features', default='sift+nn', help='feature preset of the --world runs')
+    ap.add_argument('--gps-noise', type=float, default=None, metavar='SIGMA_M',
+                    help='--world GPS input: the ground truth + this noise (real sets)')
+    ap.add_argument('--out', type=Path, default=None,
+                    help='folder for the --world outputs (default: a new temporary folder)')
+    ap.add_argument('--skip-synthetic', action='store_true',
+                    help='only the --world tables (no accuracy / timing on correspondences)')
     args = ap.parse_args(argv)
     overrides = _overrides(args.set)
+    if args.world:
+        out_root = args.out or Path(tempfile.mkdtemp(prefix='cvdsfm_bench_'))
+        world_tables(args.world, args.features, args.gps_noise, args.set, out_root)
+        print(f'\n--world outputs (poses, reports, plots) in {out_root}', flush=True)
+    if args.skip_synthetic:
+        return 0
     print('## Accuracy (40 images: 30 ground + 10 aerial, priors 1 m / 2 deg)')
     print('| system | registered | mean err m | max err m | err after Sim(3) to GT m '
           '| reproj px | time s |')
