@@ -57,7 +57,7 @@ def add_settings_argument(parser: argparse.ArgumentParser) -> None:
                         + ', e.g. mapping.global_update_fraction=0')
 
 
-OVERRIDE_SECTIONS = ('mapping', 'features', 'pairs')
+OVERRIDE_SECTIONS = ('mapping', 'features', 'pairs')  # the node parameters' prefixes
 
 
 def component_configs(items) -> dict:
@@ -66,7 +66,7 @@ def component_configs(items) -> dict:
     from cvdsfm_ros.core.features import FeatureConfig
     from cvdsfm_ros.core.features.config import PairConfig
     from cvdsfm_ros.core.mapping import MapperConfig
-    classes = {'mapping': MapperConfig, 'features': FeatureConfig, 'pairs': PairConfig}
+    classes = dict(zip(OVERRIDE_SECTIONS, (MapperConfig, FeatureConfig, PairConfig)))
     try:
         values = cfgmod.parse_overrides(items, classes)
         return {name: cls(**values[name]) for name, cls in classes.items()}
@@ -172,8 +172,7 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
     report = evaluate(estimates, ds, reprojection_px=reproj if np.isfinite(reproj) else None)
     meta = {'method': 'cvdsfm' + (' (Variant A: no cross-view prior)' if args.no_prior else ''),
             'features': args.features, 'settings': list(args.set), 'gps_input': gps_text,
-            'images': len(frames),
-            'runtime_s': round(seconds, 1),
+            'images': len(frames), 'runtime_s': round(seconds, 1),
             'seconds_per_image': {k: float(np.median(v)) if v else None
                                   for k, v in pipe.timings_s.items()}}
     result = json.loads(report.to_json())
