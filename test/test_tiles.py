@@ -8,7 +8,7 @@ import rasterio
 from rasterio.transform import from_origin
 
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
-from cvdsfm_ros.core.tiles import GeoRaster, TileError
+from cvdsfm_ros.core.tiles import GeoRaster, OffRasterError, TileError
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
 ORTHO = DATA / 'ci_brighton_small' / 'ortho' / 'laz_ortho_0.25m.tif'
@@ -93,10 +93,32 @@ def test_alpha_mask_and_off_raster(utm_raster, frame):
     r = GeoRaster(path, frame)
     tile = r.crop((-45.0, 45.0), (20, 20), m_per_px=0.5)
     assert not tile.mask[10, 10] and (tile.image[10, 10] == 0).all()
-    with pytest.raises(TileError, match='off the raster.*E \\['):
+    with pytest.raises(OffRasterError, match='off the raster.*E \\['):
         r.crop((500.0, 0.0), (20, 20))
+    assert issubclass(OffRasterError, TileError)
     # The LRU cache returns the same tile object.
     assert r.crop((1.0, 1.0), (30, 30)) is r.crop((1.0, 1.0), (30, 30))
+
+
+def test_crop_across_the_edge_is_clipped_and_masked(utm_raster, frame):
+    """Check: a crop centred just beyond the raster's edge is clipped and masked.
+
+    Data where it overlaps, masked elsewhere, never an exception (a drone whose GPS lies past
+    the orthophoto's edge).
+    """
+    path, _ = utm_raster
+    r = GeoRaster(path, frame)
+    e0, n0, e1, n1 = r.enu_bounds_m
+    centre = (e1 + 5.0, 0.5 * (n0 + n1))  # 5 m east of the edge
+    assert not r.covers(centre)
+    tile = r.crop(centre, (80, 80), m_per_px=0.5)  # 40 m wide: 15 m of it on the raster
+    assert tile.size_px == (80, 80)
+    assert 0.2 < tile.valid_fraction < 0.5
+    east_of_edge = tile.px_to_enu(np.array([[79.0, 40.0]]))[0, 0]
+    assert east_of_edge > e1 and not tile.mask[40, 79]
+    assert tile.mask[40, 5] and (tile.image[~tile.mask] == 0).all()
+    with pytest.raises(TileError, match='finite'):
+        r.crop((float('nan'), 0.0), (20, 20))
 
 
 def test_window_read_only(utm_raster, frame, monkeypatch):

@@ -42,6 +42,10 @@ class PipelineConfig:
     whole_tile_half_size_m: float = field(default=150.0, metadata={
         'help': 'half-size of the search crop when no coarse position is known',
         'min': 10.0, 'max': 10000.0})
+    dem_path: str = field(default='', metadata={
+        'help': 'optional DEM/DSM GeoTIFF of terrain heights (metres, ellipsoidal)'})
+    dem_sigma_m: float = field(default=0.5, metadata={
+        'help': 'standard deviation of the DEM heights', 'min': 0.01, 'max': 100.0})
 
 
 @dataclass
@@ -101,8 +105,12 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
                    heading_rad: Optional[float] = None,
                    heading_sigma_rad: Optional[float] = None,
                    altitude_m: Optional[float] = None,
-                   pitch_rad: Optional[float] = None) -> Any:
+                   pitch_rad: Optional[float] = None,
+                   min_tile_valid_fraction: float = 0.02) -> Any:
     """Run a cross-view estimator on one image; ``get_tile(centre_xy, sigma)`` cuts the crop.
+
+    A crop wholly off the raster (:class:`~cvdsfm_ros.core.tiles.OffRasterError`) or with less
+    than ``min_tile_valid_fraction`` of raster data in it gives "no estimate: off the raster".
 
     A ground view carries too little of the scene for a search over a whole raster, so a
     ground image without a coarse position gets no estimate rather than a slow, unreliable one.
@@ -111,7 +119,17 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
     if kind == 'ground' and gps_xy_m is None:
         return CrossViewEstimate.invalid('ground image without a coarse position (GPS)',
                                          'ground_bev_correlation')
-    tile = get_tile(gps_xy_m, gps_sigma_m)
+    from cvdsfm_ros.core.tiles import OFF_RASTER, OffRasterError
+    name = 'aerial_homography' if kind == 'aerial' else 'ground_bev_correlation'
+    try:
+        tile = get_tile(gps_xy_m, gps_sigma_m)
+    except OffRasterError as e:
+        return CrossViewEstimate.invalid(f'no estimate: {OFF_RASTER} ({e})',
+                                         getattr(estimator, 'name', name))
+    if tile.valid_fraction < min_tile_valid_fraction:
+        return CrossViewEstimate.invalid(
+            f'no estimate: {OFF_RASTER} (the crop holds {100 * tile.valid_fraction:.1f}% '
+            f'raster data)', getattr(estimator, 'name', name))
     h, w = image.shape[:2]
     intr = intrinsics or Intrinsics.default_for(w, h)
     return estimator.estimate(image, intr, tile, kind, gps_xy_m=gps_xy_m,
@@ -159,6 +177,22 @@ def attach_gps(prior: Any, gps_enu_m: Optional[np.ndarray], gps_sigma_m: Optiona
     return prior
 
 
+def terrain_model(frame: LocalFrame, mapper_config: Any, dem_path: str = '',
+                  dem_sigma_m: float = 0.5) -> Any:
+    """Build a run's terrain model: an optional DEM, heights from the data, a default."""
+    from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
+    dem = DemRaster(dem_path, frame, dem_sigma_m) if dem_path else None
+    c = mapper_config
+    return TerrainModel(c.ground_height_m, 0.0, dem, c.terrain_radius_m, c.terrain_floor_sigma_m)
+
+
+def height_above_terrain(terrain: Any, enu_m: np.ndarray) -> Optional[float]:
+    """Height of an ENU position above the terrain under it (None when not above it)."""
+    t = terrain.height(np.asarray(enu_m[:2], float))
+    h = float(enu_m[2]) - t.height_m
+    return h if h > 0 else None
+
+
 class LocalizationPipeline:
     """Register images one by one into a geo-referenced incremental map."""
 
@@ -173,7 +207,9 @@ class LocalizationPipeline:
         self.frame = frame
         self.features = get_pipeline(config.features, feature_config or FeatureConfig())
         self.pair_cfg = pair_config or PairConfig()
-        self.mapper = Mapper(mapper_config or MapperConfig())
+        mcfg = mapper_config or MapperConfig()
+        self.terrain = terrain_model(frame, mcfg, config.dem_path, config.dem_sigma_m)
+        self.mapper = Mapper(mcfg, self.terrain)
         self.raster = None
         self.estimator = None
         if config.use_crossview_prior and raster_path:
@@ -187,35 +223,56 @@ class LocalizationPipeline:
         self.priors: Dict[str, Any] = {}
         self.timings_s: Dict[str, List[float]] = {'features': [], 'matching': [],
                                                   'crossview': [], 'mapper': []}
+        self.failures: List[tuple] = []  # (image id, stage, message) of errors survived
+        self.last_frontend: Optional[tuple] = None  # (features, estimate) of the last image
 
     def cross_view(self, item: ImageInput) -> Any:
         """Estimate the cross-view prior of one image (None without raster or estimator)."""
         if self.estimator is None:
             return None
         use = self.cfg.use_gps and item.gps_enu_m is not None
+        altitude = item.altitude_agl_m
+        if altitude is None and use and item.kind == 'aerial' and len(item.gps_enu_m) >= 3:
+            altitude = height_above_terrain(self.terrain, item.gps_enu_m)
         return estimate_prior(
             self.estimator, lambda c, s: crop_for(self.raster, c, s, self.cfg), item.image,
             item.intrinsics, item.kind,
             np.asarray(item.gps_enu_m[:2], float) if use else None,
             item.gps_sigma_m if use else None, item.heading_rad, item.heading_sigma_rad,
-            item.altitude_agl_m)
+            altitude)
 
-    def process(self, item: ImageInput, step: bool = True) -> Any:
-        """Run every stage for one image; return the mapper's step result (or None)."""
+    def process(self, item: ImageInput, step: bool = True, features: Any = None,
+                estimate: Any = None) -> Any:
+        """Run every stage for one image; return the mapper's step result (or None).
+
+        ``features`` / ``estimate``: the front end's results from an earlier run of the same
+        image (``cvdsfm run --resume``), used instead of extracting and estimating again.
+        An error of the cross-view estimator costs the image its cross-view prior only (it is
+        recorded in :attr:`failures`); any other error propagates (the image is not added).
+        """
         from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
         from cvdsfm_ros.core.features.verify import verify_matches
         from cvdsfm_ros.core.mapping import ImageObservation
         t0 = time.perf_counter()
-        feats = self.features.extract(item.image)
+        feats = features if features is not None else self.features.extract(item.image)
         self.timings_s['features'].append(time.perf_counter() - t0)
-        h, w = item.image.shape[:2]
+        h, w = item.image.shape[:2] if item.image is not None else feats.image_size[::-1]
         self.mapper.add_image(ImageObservation(
             image_id=item.image_id, vehicle=item.vehicle, kind=item.kind,
             stamp_ns=item.stamp_ns, intrinsics=item.intrinsics, width_px=w, height_px=h,
-            keypoints=np.asarray(feats.keypoints, float)))
+            keypoints=np.asarray(feats.keypoints, float), altitude_agl_m=item.altitude_agl_m))
         t0 = time.perf_counter()
-        estimate = self.cross_view(item)
+        if estimate is None:
+            try:
+                estimate = self.cross_view(item)
+            except Exception as e:  # noqa: BLE001 - the image goes on without the prior
+                log.warning('image %s: cross-view estimator failed: %s: %s', item.image_id,
+                            type(e).__name__, e)
+                self.failures.append((item.image_id, 'crossview', f'{type(e).__name__}: {e}'))
+                from cvdsfm_ros.core.crossview import CrossViewEstimate
+                estimate = CrossViewEstimate.invalid(f'estimator error: {e}', 'error')
         self.timings_s['crossview'].append(time.perf_counter() - t0)
+        self.last_frontend = (feats, estimate)
         prior = prior_observation(item.image_id, estimate)
         if prior is None and self.cfg.use_gps:
             prior = gps_prior_observation(item.image_id, item.gps_enu_m, item.gps_sigma_m,

@@ -38,6 +38,13 @@ class TileError(ValueError):
     """A crop was requested off the raster, or the raster cannot be read."""
 
 
+class OffRasterError(TileError):
+    """A crop that does not overlap the raster at all: "no estimate", not a failure."""
+
+
+OFF_RASTER = 'off the raster'  # the phrase that names this case in messages (GetTile too)
+
+
 @dataclass(frozen=True)
 class Tile:
     """A north-up, ENU-aligned crop of a raster.
@@ -52,6 +59,11 @@ class Tile:
     geotransform: Tuple[float, float, float, float, float, float]
     m_per_px: float
     center_enu_m: Tuple[float, float]
+
+    @property
+    def valid_fraction(self) -> float:
+        """Share of the tile's pixels that hold raster data (0 when wholly off the raster)."""
+        return float(np.count_nonzero(self.mask)) / max(self.mask.size, 1)
 
     @property
     def size_px(self) -> Tuple[int, int]:
@@ -176,23 +188,42 @@ class GeoRaster:
         return f'E [{e0:.1f}, {e1:.1f}] m, N [{n0:.1f}, {n1:.1f}] m'
 
     # -- crops ------------------------------------------------------------------------------
+    def overlaps(self, center_enu_xy_m, half_size_m: Tuple[float, float]) -> bool:
+        """Whether an ENU-aligned rectangle (centre, half width/height) overlaps the raster."""
+        cx, cy = float(center_enu_xy_m[0]), float(center_enu_xy_m[1])
+        hx, hy = float(half_size_m[0]), float(half_size_m[1])
+        t = np.linspace(-1.0, 1.0, 9)
+        e = np.concatenate([cx + hx * t, np.full_like(t, cx + hx), cx + hx * t,
+                            np.full_like(t, cx - hx)])
+        n = np.concatenate([np.full_like(t, cy + hy), cy + hy * t, np.full_like(t, cy - hy),
+                            cy + hy * t])
+        col, row = self.enu_to_raster_px(e, n)
+        return bool(col.max() > 0 and col.min() < self._ds.width
+                    and row.max() > 0 and row.min() < self._ds.height)
+
     def crop(self, center_enu_xy_m, size_px: Tuple[int, int] = (512, 512),
              m_per_px: Optional[float] = None) -> Tile:
         """Cut a north-up ENU-aligned tile of ``size_px`` = (w, h) around an ENU position.
 
-        ``m_per_px`` defaults to the raster's native resolution. Raises :class:`TileError` when
-        the centre is off the raster.
+        ``m_per_px`` defaults to the raster's native resolution. A crop reaching beyond the
+        raster's edge (or into its no-data parts) is returned whole with those pixels masked
+        (``Tile.mask`` False, image black); the centre itself may lie off the raster. Raises
+        :class:`OffRasterError` only when the crop does not overlap the raster at all, and
+        :class:`TileError` for invalid arguments.
         """
         w, h = int(size_px[0]), int(size_px[1])
         if w <= 0 or h <= 0:
             raise TileError(f'tile size must be positive, got {size_px}')
         s = float(m_per_px or self.m_per_px)
-        if not s > 0:
+        if not s > 0 or not np.isfinite(s):
             raise TileError(f'm_per_px must be positive, got {m_per_px}')
         cx, cy = float(center_enu_xy_m[0]), float(center_enu_xy_m[1])
-        if not self.covers((cx, cy)):
-            raise TileError(f'position E {cx:.1f} m, N {cy:.1f} m is off the raster '
-                            f'{self.path.name} ({self._bounds_text()})')
+        if not (np.isfinite(cx) and np.isfinite(cy)):
+            raise TileError(f'crop centre must be finite, got ({cx}, {cy})')
+        if not self.overlaps((cx, cy), (0.5 * w * s, 0.5 * h * s)):
+            raise OffRasterError(f'crop of {w * s:.0f} x {h * s:.0f} m at E {cx:.1f} m, '
+                                 f'N {cy:.1f} m is {OFF_RASTER} {self.path.name} '
+                                 f'({self._bounds_text()})')
         key = (round(cx, 4), round(cy, 4), w, h, round(s, 6))
         if key in self._cache:
             self._cache.move_to_end(key)
@@ -227,7 +258,7 @@ class GeoRaster:
         c0, r0 = max(c0, 0), max(r0, 0)
         c1, r1 = min(c1, ds.width), min(r1, ds.height)
         if c1 <= c0 or r1 <= r0:
-            raise TileError(f'tile does not overlap raster {self.path.name}')
+            raise OffRasterError(f'tile is {OFF_RASTER} {self.path.name}')
         window = Window(c0, r0, c1 - c0, r1 - r0)
         # Read decimated when the tile is much coarser than the raster (anti-aliasing).
         factor = max(1, int(np.floor(s / self.m_per_px)))

@@ -130,6 +130,9 @@ class CrossViewPriorNode(Node):
             raise RuntimeError('tile request timed out')
         res = future.result()
         if not res.success:
+            from cvdsfm_ros.core.tiles import OFF_RASTER, OffRasterError
+            if OFF_RASTER in res.message:  # "no estimate", not a failure of this node
+                raise OffRasterError(f'tile_server: {res.message}')
             raise RuntimeError(f'tile_server: {res.message}')
         return tile_from_msg(res.tile)
 

@@ -27,7 +27,12 @@ class TileServer(Node):
         self.srv = self.create_service(GetTile, self.cfg.service_name, self._on_request)
         self.raster = self._open_raster()
         if self.raster is not None:
-            tile = self._crop(0.0, 0.0, 0, 0, 0.0)
+            from cvdsfm_ros.core.tiles import TileError
+            try:
+                tile = self._crop(0.0, 0.0, 0, 0, 0.0)
+            except TileError as e:  # a datum off the raster: serve requests, latch nothing
+                tile = None
+                self.get_logger().warn(f'no tile at the datum: {e}')
             if tile is not None:
                 self.tile_pub.publish(self._to_msg(tile))
                 self.get_logger().info(
@@ -82,6 +87,10 @@ class TileServer(Node):
         except Exception as e:  # noqa: BLE001 - answer the client, keep serving
             response.success = False
             response.message = str(e)
+            from cvdsfm_ros.core.tiles import OffRasterError
+            if isinstance(e, OffRasterError):  # a normal answer: the client says "no estimate"
+                self.get_logger().debug(f'tile request: {e}')
+                return response
             self.get_logger().warn(f'tile request ({request.center_x_m:.1f}, '
                                    f'{request.center_y_m:.1f}) failed: {e}')
         return response

@@ -73,13 +73,22 @@ class MapperConfig:
     lambda_m: float = _f(0.1, 'scale of the relative-motion (x/y) prior information', 0.0)
     alpha: float = _f(0.01, 'w_i = 1 / (1 + alpha N_matches_i)', 0.0)
     beta: float = _f(0.01, 'w_ij = 1 / (1 + beta N_matches_ij)', 0.0)
-    ground_height_m: float = _f(0.0, 'terrain height (ENU up) of the weak z prior', -1e4, 1e4)
+    ground_height_m: float = _f(0.0, 'terrain height (ENU up) where neither a DEM nor the data '
+                                     '(GPS altitudes of ground cameras, drone GPS minus AGL) '
+                                     'say otherwise', -1e4, 1e4)
+    terrain_radius_m: float = _f(30.0, 'terrain heights from the data: samples weigh in by '
+                                       'exp(-d^2 / 2 r^2) of their horizontal distance', 1.0)
+    terrain_floor_sigma_m: float = _f(0.5, 'least uncertainty of a terrain height from the '
+                                           'data (slopes, mounting heights)', 0.01)
     ground_camera_height_m: float = _f(2.0, 'ground camera height above terrain', 0.0)
     ground_z_sigma_m: float = _f(2.0, 'weak z prior sigma, ground cameras', 0.01)
     ground_pitch_deg: float = _f(0.0, 'nominal pitch below horizon, ground cameras', -90, 90)
     ground_tilt_sigma_deg: float = _f(10.0, 'weak roll/pitch prior sigma, ground', 0.1)
     aerial_altitude_m: float = _f(60.0, 'nominal aerial camera height above terrain', 0.0)
-    aerial_z_sigma_m: float = _f(50.0, 'weak z prior sigma, aerial cameras', 0.01)
+    aerial_z_sigma_m: float = _f(50.0, 'weak z prior sigma, aerial cameras without an AGL '
+                                       'altitude', 0.01)
+    aerial_agl_sigma_m: float = _f(2.0, 'sigma of a drone\'s altitude above ground (AGL, e.g. '
+                                        'barometric relative altitude) against the terrain', 0.01)
     aerial_pitch_deg: float = _f(90.0, 'nominal pitch below horizon, aerial (90 = nadir)',
                                  -90, 90)
     aerial_tilt_sigma_deg: float = _f(40.0, 'weak roll/pitch prior sigma, aerial', 0.1)

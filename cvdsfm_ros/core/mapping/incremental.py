@@ -37,11 +37,16 @@ from cvdsfm_ros.core.mapping.config import MapperConfig
 from cvdsfm_ros.core.mapping.graph import FactorBuilder, FactorSpec, Graph
 from cvdsfm_ros.core.mapping.tracks import (Tracks, feat, max_ray_angle_deg, project,
                                             projection_matrix, triangulate)
+from cvdsfm_ros.core.terrain import TerrainModel
 from cvdsfm_ros.core.types import AERIAL, KINDS, Intrinsics
 
 LOG = logging.getLogger(__name__)
 
 WAITING, REGISTERED, PRIOR_ONLY = 'waiting', 'registered', 'prior_only'
+
+# z sigma of the weak prior of an image whose own GPS altitude is the only height known: its
+# GPS factor sets z alone (the weak prior keeps roll and pitch)
+_FREE_Z_SIGMA_M = 1e4
 
 
 @dataclass
@@ -56,6 +61,7 @@ class ImageObservation:
     width_px: int
     height_px: int
     keypoints: np.ndarray
+    altitude_agl_m: Optional[float] = None  # a drone's height above the ground under it
 
 
 @dataclass
@@ -111,10 +117,13 @@ class _Img:
 class Mapper:
     """Incremental SfM with cross-view priors on GTSAM iSAM2 (see the module docstring)."""
 
-    def __init__(self, config: Optional[MapperConfig] = None) -> None:
-        """Create an empty map."""
+    def __init__(self, config: Optional[MapperConfig] = None,
+                 terrain: Optional[TerrainModel] = None) -> None:
+        """Create an empty map; ``terrain`` (with a DEM, say) replaces the data-only model."""
         self.cfg = config or MapperConfig()
         c = self.cfg
+        self.terrain = terrain or TerrainModel(c.ground_height_m, 0.0, None,
+                                               c.terrain_radius_m, c.terrain_floor_sigma_m)
         self.builder = FactorBuilder(c.pixel_sigma_px, c.huber_k)
         self.graph = Graph(self.builder, c.relinearize_threshold, c.relinearize_skip,
                            c.max_rebuilds_per_step, c.post_updates,
@@ -177,8 +186,26 @@ class Mapper:
         self.tracks.add_image(img.idx, len(kps))
         if o.image_id in self.pending_priors:
             img.prior = self.pending_priors.pop(o.image_id)
+            self._terrain_sample(img)
         self._flush_matches()
         return True
+
+    def _terrain_sample(self, img: _Img) -> None:
+        """Add a terrain height sample from the image's GPS altitude (ground camera or AGL)."""
+        p, c = img.prior, self.cfg
+        if p is None or p.gps_enu_m is None or p.gps_sigma_m is None:
+            return
+        g = np.asarray(p.gps_enu_m, float).reshape(-1)
+        if len(g) < 3:
+            return
+        s_v = float(np.broadcast_to(np.asarray(p.gps_sigma_m, float), (3,))[2])
+        if img.obs.kind == AERIAL:
+            if img.obs.altitude_agl_m is None:
+                return
+            z, s = g[2] - float(img.obs.altitude_agl_m), np.hypot(s_v, c.aerial_agl_sigma_m)
+        else:
+            z, s = g[2] - c.ground_camera_height_m, np.hypot(s_v, c.terrain_floor_sigma_m)
+        self.terrain.add_sample(img.obs.image_id, g[:2], z, s)
 
     def _camera_for(self, o: ImageObservation) -> int:
         """Return the vehicle's camera id; its first calibration (CameraInfo) replaces f_init."""
@@ -276,6 +303,7 @@ class Mapper:
             return True
         had = img.prior is not None
         img.prior = p
+        self._terrain_sample(img)
         if self.geo and img.slot is not None and not had:
             self._add_prior_factors(img, self._pose_key(img), [])
         return True
@@ -322,14 +350,36 @@ class Mapper:
         self.next_slot += 1
         return ga.pose_key(img.slot)
 
-    def _kind_nominal(self, img: _Img) -> Tuple[float, float, float, float]:
-        """(pitch_down_rad, tilt_sigma_rad, z_m, z_sigma_m) of the image's camera kind."""
-        c = self.cfg
+    def _kind_nominal(self, img: _Img, xy=None) -> Tuple[float, float, float, float]:
+        """(pitch_down_rad, tilt_sigma_rad, z_m, z_sigma_m) of the image's camera kind.
+
+        z is the terrain height under the camera (``xy``, else its prior's position; see
+        :class:`~cvdsfm_ros.core.terrain.TerrainModel`, the image's own GPS left out) plus the
+        camera's height above it: a ground camera's mounting height, a drone's AGL altitude or
+        the nominal flight height. An image whose own GPS altitude is all that is known of
+        heights gets a free z here (its GPS factor sets it).
+        """
+        c, p = self.cfg, img.prior
+        if xy is None and p is not None:
+            xy = (p.x_m, p.y_m)
+        own_z = p is not None and p.gps_enu_m is not None and p.gps_sigma_m is not None \
+            and np.asarray(p.gps_enu_m).size >= 3
+        if xy is None:
+            terrain = None if own_z else self.terrain.default
+        else:
+            terrain = self.terrain.height(xy, exclude=img.obs.image_id, use_default=not own_z)
         if img.obs.kind == AERIAL:
-            return (np.radians(c.aerial_pitch_deg), np.radians(c.aerial_tilt_sigma_deg),
-                    c.ground_height_m + c.aerial_altitude_m, c.aerial_z_sigma_m)
-        return (np.radians(c.ground_pitch_deg), np.radians(c.ground_tilt_sigma_deg),
-                c.ground_height_m + c.ground_camera_height_m, c.ground_z_sigma_m)
+            pitch, tilt = np.radians(c.aerial_pitch_deg), np.radians(c.aerial_tilt_sigma_deg)
+            if img.obs.altitude_agl_m is not None:
+                above, s_above = float(img.obs.altitude_agl_m), c.aerial_agl_sigma_m
+            else:
+                above, s_above = c.aerial_altitude_m, c.aerial_z_sigma_m
+        else:
+            pitch, tilt = np.radians(c.ground_pitch_deg), np.radians(c.ground_tilt_sigma_deg)
+            above, s_above = c.ground_camera_height_m, c.ground_z_sigma_m
+        if terrain is None:
+            return pitch, tilt, float(np.asarray(p.gps_enu_m, float)[2]), _FREE_Z_SIGMA_M
+        return pitch, tilt, terrain.height_m + above, float(np.hypot(s_above, terrain.sigma_m))
 
     def _prior_pose(self, img: _Img) -> np.ndarray:
         p = img.prior
@@ -347,9 +397,9 @@ class Mapper:
     def _registered(self) -> List[_Img]:
         return [i for i in self.by_idx if i.state == REGISTERED]
 
-    def _weak_specs(self, img: _Img, key: int) -> List[FactorSpec]:
+    def _weak_specs(self, img: _Img, key: int, xy=None) -> List[FactorSpec]:
         """Kind-specific weak roll/pitch and height prior (geo frame only)."""
-        pitch, tilt_sigma, z, z_sigma = self._kind_nominal(img)
+        pitch, tilt_sigma, z, z_sigma = self._kind_nominal(img, xy)
         g = pr.gravity_in_camera(pitch)
         return [FactorSpec('tilt_z', (key,), {'g': g.tolist(), 'z': z, 'tilt_sigma': tilt_sigma,
                                               'z_sigma': z_sigma})]
@@ -643,7 +693,8 @@ class Mapper:
             specs += self._observe(lm, ia, qa, ka) + self._observe(lm, ib, qb, kb)
         ia.n_map_matches = ib.n_map_matches = len(pts)
         if self.geo:
-            specs += self._weak_specs(ia, ka) + self._weak_specs(ib, kb)
+            specs += self._weak_specs(ia, ka, T_map_a[:2, 3]) + \
+                self._weak_specs(ib, kb, T_map_b[:2, 3])
             specs += self._add_prior_factors(ia, ka, [], apply=False)
             ib.state = REGISTERED  # so that the relative terms see a
             ia.state = REGISTERED
@@ -888,7 +939,7 @@ class Mapper:
         reg[img.idx] = img
         specs += self._triangulate_new(img, T, reg, vals)
         if self.geo:
-            specs += self._weak_specs(img, key)
+            specs += self._weak_specs(img, key, T[:2, 3])
             nbs = [reg[o] for o in self.tracks.neighbors.get(img.idx, {})
                    if o in reg and o != img.idx]
             specs += self._add_prior_factors(img, key, nbs, apply=False)

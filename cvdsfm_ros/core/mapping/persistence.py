@@ -52,6 +52,8 @@ def save(m, directory) -> None:
         intr = o.intrinsics
         images.append({'id': o.image_id, 'vehicle': o.vehicle, 'kind': o.kind,
                        'stamp_ns': int(o.stamp_ns), 'width': o.width_px, 'height': o.height_px,
+                       'altitude_agl_m': None if o.altitude_agl_m is None
+                       else float(o.altitude_agl_m),
                        'intrinsics': None if intr is None else
                        [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
                        'prior': _prior_to_json(img.prior), 'state': img.state,
@@ -136,11 +138,13 @@ def load(directory, config: Optional[MapperConfig] = None):
             fx, fy, cx, cy = im['intrinsics']
             intr = Intrinsics(im['width'], im['height'], fx, fy, cx, cy)
         o = ImageObservation(im['id'], im['vehicle'], im['kind'], im['stamp_ns'], intr,
-                             im['width'], im['height'], arr[f'kp_{n}'])
+                             im['width'], im['height'], arr[f'kp_{n}'],
+                             im.get('altitude_agl_m'))  # absent in older maps
         cam_id = m._camera_for(o)
         img = _Img(n, o, cam_id, _prior_from_json(im['id'], im['prior']), im['state'],
                    im['slot'], im['n_map_matches'], im['steps_waited'])
         img.prior_outlier = bool(im.get('prior_outlier', False))  # absent in older maps
+        m._terrain_sample(img)
         m.images[o.image_id] = img
         m.by_idx.append(img)
         m.tracks.add_image(n, len(o.keypoints))

@@ -25,6 +25,9 @@ class SynthConfig:
     datum_lat_deg: float = _f(52.0907, 'latitude of the scene centre (datum)', -80.0, 84.0)
     datum_lon_deg: float = _f(5.1214, 'longitude of the scene centre (datum)', -180.0, 180.0)
     datum_alt_m: float = _f(0.0, 'ellipsoidal height of the ground at the datum')
+    terrain_height_m: float = _f(0.0, 'height of the ground in the output ENU frame: negative '
+                                 'puts the datum (ENU origin) above the ground, as a site datum '
+                                 'at a drone\'s mean GPS position', -1000.0, 1000.0)
     extent_m: float = _f(200.0, 'side of the square scene', 20.0, 2000.0)
     layout_yaw_deg: float = _f(17.0, 'rotation of the street grid from ENU east, CCW', -90.0, 90.0)
     # --- scene content
@@ -135,3 +138,8 @@ PRESETS: Dict[str, SynthConfig] = {
         num_trees=40, ground_num_frames=300, drone_num_frames=300,
         drone_altitude_m=(40.0, 120.0)),
 }
+
+# The tiny world with its datum 35 m above the ground (real sites: a datum at the drones' mean
+# GPS position): nothing may assume the ground at the datum's height.
+PRESETS['tiny_high_datum'] = replace(PRESETS['tiny'], name='synth_tiny_high_datum',
+                                     terrain_height_m=-35.0)

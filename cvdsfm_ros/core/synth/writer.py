@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cvdsfm_ros.core.config import from_dict, to_dict
-from cvdsfm_ros.core.geodesy import LocalFrame
+from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.rotations import quat_from_matrix
 from cvdsfm_ros.core.synth import gnss
 from cvdsfm_ros.core.synth.bagwriter import BagWriter, camera_frame_id
@@ -121,7 +121,13 @@ def generate(out_dir: Path | str, config: SynthConfig, seed: int = 0, preset: st
     write_geotiff(out_dir / 'satellite.tif', ortho)
     result.seconds['satellite'] = time.perf_counter() - t0
 
-    frame = scene.local_frame
+    # The scene is built with its ground at u = 0; the outputs are in the ENU frame of a datum
+    # `terrain_height_m` away from the ground (a site datum above the ground, as at a drone's
+    # mean GPS position): positions shift by it and the datum's height by its negative.
+    shift = np.array([0.0, 0.0, config.terrain_height_m])
+    frame = output_frame(scene)
+    for fx in fixes.values():
+        fx.enu_m = fx.enu_m + shift
     index = {v: 0 for v in fixes}
     rows = []
     t0 = time.perf_counter()
@@ -149,7 +155,7 @@ def generate(out_dir: Path | str, config: SynthConfig, seed: int = 0, preset: st
                 w.write_frame(s.vehicle, s.stamp_ns, s.intrinsics, rgb, png,
                               (float(lat), float(lon), float(alt)), model.sigma_h_m,
                               model.sigma_v_m)
-            rows.append(_csv_row(frame, s, gps, fx.heading_rad[k], model))
+            rows.append(_csv_row(frame, s, gps, fx.heading_rad[k], model, shift))
     result.seconds['render'] = time.perf_counter() - t0
     _write_csv(out_dir / 'frames.csv', rows)
     _write_world_json(out_dir, scene, samples, preset, bags, compressed, ortho.epsg)
@@ -158,10 +164,16 @@ def generate(out_dir: Path | str, config: SynthConfig, seed: int = 0, preset: st
     return result
 
 
+def output_frame(scene: Scene) -> LocalFrame:
+    """The ENU frame of the outputs: the scene's datum moved off the ground (terrain_height_m)."""
+    d = scene.datum
+    return LocalFrame(Datum(d.lat_deg, d.lon_deg, d.alt_m - scene.config.terrain_height_m))
+
+
 def _csv_row(frame: LocalFrame, s: CameraSample, gps: np.ndarray, heading: float,
-             model: gnss.NoiseModel) -> list:
+             model: gnss.NoiseModel, shift: np.ndarray) -> list:
     """One frames.csv row."""
-    c = s.T_map_cam[:3, 3]
+    c = s.T_map_cam[:3, 3] + shift
     lat, lon, alt = frame.enu_to_lla(*c)
     q = quat_wxyz(s.T_map_cam[:3, :3])
     k = s.intrinsics
@@ -170,7 +182,7 @@ def _csv_row(frame: LocalFrame, s: CameraSample, gps: np.ndarray, heading: float
             *(repr(float(v)) for v in q), f'{float(lat):.10f}', f'{float(lon):.10f}',
             f'{float(alt):.4f}', *(f'{float(v):.4f}' for v in gps), model.sigma_h_m,
             model.sigma_v_m, f'{float(heading):.6f}', f'{model.heading_sigma_rad:.6f}',
-            f'{float(c[2]) - GROUND_HEIGHT_M:.4f}']
+            f'{float(s.T_map_cam[2, 3]) - GROUND_HEIGHT_M:.4f}']
 
 
 def _write_csv(path: Path, rows: list) -> None:
@@ -194,11 +206,11 @@ def _write_world_json(out_dir: Path, scene: Scene, samples: List[CameraSample], 
     doc = {
         'name': cfg.name,
         'datum': {'lat_deg': scene.datum.lat_deg, 'lon_deg': scene.datum.lon_deg,
-                  'alt_m': scene.datum.alt_m},
+                  'alt_m': output_frame(scene).datum.alt_m},
         'utm_epsg': epsg, 'preset': preset, 'seed': scene.seed,
         'satellite': 'satellite.tif', 'satellite_m_per_px': cfg.satellite_m_per_px,
         'satellite_appearance_change': cfg.satellite_appearance_change,
-        'images_dir': 'images', 'frames': 'frames.csv', 'ground_height_m': GROUND_HEIGHT_M,
+        'images_dir': 'images', 'frames': 'frames.csv', 'ground_height_m': GROUND_HEIGHT_M + cfg.terrain_height_m,
         'bags': {k: v for k, v in BAG_DIRS.items()} if bags else {},
         'vehicles': vehicles, 'generator': 'cvdsfm synth', 'config': to_dict(cfg),
         'scene': scene.to_json(),
