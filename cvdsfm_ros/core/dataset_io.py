@@ -27,7 +27,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -311,6 +311,8 @@ def _load_real(root: Path, cfg: RealSetConfig) -> Dataset:
                            path, diff)
         enu = csv_enu
     frames = [_real_frame(i, r, enu[i], cfg) for i, r in enumerate(rows)]
+    _say_intrinsics(path, rows)
+    _exact_poses(root / 'poses.json', frames)
     used = set()
     for f in frames:  # EXIF time has 1 s resolution: keep stamps distinct, 1 ns apart
         while (f.vehicle, f.stamp_ns) in used:
@@ -321,16 +323,82 @@ def _load_real(root: Path, cfg: RealSetConfig) -> Dataset:
                    images_dir=root / 'images', ortho_path=ortho[0] if ortho else None)
 
 
+def intrinsics_of_row(r: Dict[str, str], cfg: RealSetConfig = RealSetConfig()
+                      ) -> Tuple[Optional[Intrinsics], str]:
+    """Return a row's camera and its source: calibration columns, else the 35 mm focal.
+
+    ``fx``/``fy`` (with ``cx``/``cy``, default the image centre) win; else ``focal35_mm``
+    (EXIF FocalLengthIn35mmFilm) gives fx = focal35 / film width * image width; else none.
+    """
+    w, h = _opt(r, 'width'), _opt(r, 'height')
+    if not (w and h and w > 0 and h > 0):
+        return None, 'none (no image size)'
+    fx, fy = _opt(r, 'fx'), _opt(r, 'fy')
+    if fx and fx > 0:
+        fy = fy if fy and fy > 0 else fx
+        cx, cy = _opt(r, 'cx'), _opt(r, 'cy')
+        return (Intrinsics(int(w), int(h), fx, fy, (w - 1) / 2.0 if cx is None else cx,
+                           (h - 1) / 2.0 if cy is None else cy), 'fx/fy/cx/cy columns')
+    f35 = _opt(r, 'focal35_mm')
+    if f35 and f35 > 0:
+        fx = f35 / cfg.film_width_mm * w
+        return Intrinsics(int(w), int(h), fx, fx, w / 2.0, h / 2.0), 'focal35_mm (EXIF)'
+    return None, 'none (f = 1.2 max(W, H), refined)'
+
+
+def _say_intrinsics(path: Path, rows: List[Dict[str, str]]) -> None:
+    counts: Dict[str, int] = {}
+    for r in rows:
+        src = intrinsics_of_row(r)[1]
+        counts[src] = counts.get(src, 0) + 1
+    logger.info('%s: camera intrinsics from %s', path.parent.name,
+                ', '.join(f'{k} ({v} images)' for k, v in counts.items()))
+
+
+def _exact_poses(path: Path, frames: List[Frame]) -> None:
+    """Exact camera poses (rendered views) from an optional poses.json beside gt_gps.csv.
+
+    Only entries whose ``pose_source`` says "exact" become ground-truth orientations; the
+    others (EXIF GPS + gimbal angles) keep their position truth only.
+    """
+    if not path.is_file():
+        return
+    try:
+        images = json.loads(path.read_text()).get('images', {})
+    except (OSError, ValueError) as e:
+        logger.warning('%s unreadable (%s); orientation truth not loaded', path, e)
+        return
+    n = 0
+    for f in frames:
+        e = images.get(f.name)
+        if not isinstance(e, dict) or not str(e.get('pose_source', '')).startswith('exact'):
+            continue
+        try:
+            R = np.asarray(e['R_c2w_enu'], float).reshape(3, 3)  # noqa: N806
+            C = np.asarray(e['C_enu'], float).reshape(3)  # noqa: N806
+        except (KeyError, ValueError, TypeError):
+            continue
+        T = np.eye(4)  # noqa: N806
+        T[:3, :3], T[:3, 3] = R, C
+        f.T_map_cam, f.gt_enu_m = T, C.copy()
+        n += 1
+    logger.debug('%s: exact poses of %d images', path, n)
+
+
 def _real_frame(i: int, r: Dict[str, str], enu: np.ndarray, cfg: RealSetConfig) -> Frame:
     rel = _opt(r, 'xmp_RelativeAltitude')
     if rel is None:
         rel = _opt(r, 'RelativeAltitude')
     aerial = rel is not None and rel >= cfg.aerial_min_agl_m
-    w, h, f35 = _opt(r, 'width'), _opt(r, 'height'), _opt(r, 'focal35_mm')
-    intr = None
-    if w and h and f35:
-        fx = f35 / cfg.film_width_mm * w
-        intr = Intrinsics(int(w), int(h), fx, fx, w / 2.0, h / 2.0)
+    kind_col = (r.get('kind') or '').strip()
+    vehicle = cfg.aerial_vehicle if aerial else cfg.ground_vehicle
+    if kind_col:  # the set names each image's platform: one vehicle (and camera) per kind
+        aerial = kind_col != GROUND
+        if kind_col not in (GROUND, AERIAL, 'drone'):
+            vehicle = f'{kind_col}0'
+        else:
+            vehicle = cfg.aerial_vehicle if aerial else cfg.ground_vehicle
+    intr, _ = intrinsics_of_row(r, cfg)
     yaw = None
     for key in ('xmp_GimbalYawDegree', 'xmp_FlightYawDegree', 'GimbalYawDegree',
                 'FlightYawDegree'):
@@ -340,7 +408,6 @@ def _real_frame(i: int, r: Dict[str, str], enu: np.ndarray, cfg: RealSetConfig) 
             break
     stamp = _stamp_from_datetime(r.get('datetime', ''))
     stamp_ns = stamp if stamp is not None else i * 1_000_000_000
-    return Frame(name=r['image'], kind=AERIAL if aerial else GROUND,
-                 vehicle=cfg.aerial_vehicle if aerial else cfg.ground_vehicle,
+    return Frame(name=r['image'], kind=AERIAL if aerial else GROUND, vehicle=vehicle,
                  stamp_ns=stamp_ns, intrinsics=intr, gt_enu_m=np.array(enu, float),
                  heading_rad=yaw, altitude_agl_m=rel if aerial else None)

@@ -122,8 +122,8 @@ class Mapper:
         """Create an empty map; ``terrain`` (with a DEM, say) replaces the data-only model."""
         self.cfg = config or MapperConfig()
         c = self.cfg
-        self.terrain = terrain or TerrainModel(c.ground_height_m, 0.0, None,
-                                               c.terrain_radius_m, c.terrain_floor_sigma_m)
+        self.terrain = terrain if terrain is not None else TerrainModel(
+            c.ground_height_m, 0.0, None, c.terrain_radius_m, c.terrain_floor_sigma_m)
         self.builder = FactorBuilder(c.pixel_sigma_px, c.huber_k)
         self.graph = Graph(self.builder, c.relinearize_threshold, c.relinearize_skip,
                            c.max_rebuilds_per_step, c.post_updates,
