@@ -346,7 +346,7 @@ def test_cli_errors(world, tmp_path, capsys):
 
 def test_presets_are_selectable():
     """Every preset builds a scene; large and default keep the brief's building counts."""
-    minimum = {'tiny': 5, 'small': 8}  # the small worlds fit fewer buildings
+    minimum = {'tiny': 5, 'tiny_high_datum': 5, 'small': 8}  # the small worlds fit fewer buildings
     for name, cfg in PRESETS.items():
         scene = build_scene(replace(cfg, ground_num_frames=0, drone_num_frames=0), 0)
         n = len(scene.boxes_of(BUILDING))

@@ -19,7 +19,7 @@ def frame():
 
 
 def _sloped_dem(path, frame, slope=0.05, base_alt_m=163.5):
-    """A UTM DEM of a plane rising east by ``slope`` from ``base_alt_m`` at the datum."""
+    """Write a UTM DEM of a plane rising east by ``slope`` from ``base_alt_m`` at the datum."""
     e0, n0 = frame.lla_to_utm(DATUM.lat_deg, DATUM.lon_deg)
     e0, n0 = float(e0), float(n0)
     cell = 1.0

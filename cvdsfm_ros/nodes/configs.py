@@ -101,6 +101,14 @@ class CrossViewNodeConfig:
                               'sees it) instead of crossview.ground.pitch_deg, once there is one')
     queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
                          min=1, max=1000)
+    dem_path: str = _f('', 'optional DEM/DSM GeoTIFF (ellipsoidal metres): the terrain under a '
+                       'drone, whose fix altitude minus it is its height above ground',
+                       read_only=True)
+    ground_height_m: float = _f(0.0, 'terrain height (map frame, up) where neither the DEM nor '
+                                'ground vehicles\' fixes (altitude minus camera height) say',
+                                min=-1e4, max=1e4)
+    ground_camera_height_m: float = _f(2.0, 'ground cameras\' height above the terrain',
+                                       min=0.0, max=100.0)
     aerial_estimator: str = _f('aerial_homography', 'estimator for drone images',
                                read_only=True, choices=('aerial_homography', 'learned'))
     ground_estimator: str = _f('ground_bev_correlation', 'estimator for ground images',

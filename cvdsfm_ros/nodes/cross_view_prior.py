@@ -51,6 +51,7 @@ class CrossViewPriorNode(Node):
         self.map_poses = MapPoseBuffer(self.vehicles.names, self.cfg.map_pose_speed_mps,
                                        math.radians(self.cfg.map_pose_yaw_rate_deg_s))
         self.raster = None
+        self.terrain: Any = None
         self.estimators: Dict[str, Any] = {}
         self._load_core()
         self.worker = BoundedWorker(self._process, self.cfg.queue_size, 'drop_oldest',
@@ -72,6 +73,9 @@ class CrossViewPriorNode(Node):
             if self.cfg.raster_path:
                 from cvdsfm_ros.core.tiles import GeoRaster
                 self.raster = GeoRaster(self.cfg.raster_path, self.frame)
+            from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
+            dem = DemRaster(self.cfg.dem_path, self.frame) if self.cfg.dem_path else None
+            self.terrain = TerrainModel(self.cfg.ground_height_m, 0.0, dem)
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
             self.estimators = {}
             self.get_logger().error(f'cross-view estimation unavailable ({e}): '
@@ -154,7 +158,7 @@ class CrossViewPriorNode(Node):
             vehicle, stamp_ns, self.cfg.map_pose_max_age_s)
         if coarse is not None:
             gps_xy, sigma = coarse.enu_m[:2], coarse.sigma_h_m
-            altitude = float(coarse.enu_m[2]) if kind == 'aerial' else None
+            altitude = self._height_above_terrain(vehicle, kind, coarse.enu_m, fix is not None)
         if fix is None and coarse is not None and np.isfinite(coarse.sigma_yaw_rad) and \
                 coarse.sigma_yaw_rad < math.pi / 2:
             heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
@@ -178,6 +182,19 @@ class CrossViewPriorNode(Node):
             out.confidence = float(est.confidence)
             out.num_inliers = int(est.num_inliers)
         self.prior_pub.publish(out)
+
+    def _height_above_terrain(self, vehicle: str, kind: str, enu_m: np.ndarray,
+                              is_fix: bool) -> Optional[float]:
+        """Return a drone's height above the terrain under it; ground fixes add samples."""
+        xy = np.asarray(enu_m[:2], float)
+        if kind != 'aerial':
+            if is_fix:  # one sample per vehicle and 10 m cell: bounded by the area driven
+                key = (vehicle, int(xy[0] // 10.0), int(xy[1] // 10.0))
+                self.terrain.add_sample(key, xy, float(enu_m[2]) - self.cfg.ground_camera_height_m,
+                                        3.0)
+            return None
+        h = float(enu_m[2]) - self.terrain.height(xy).height_m
+        return h if h > 0 else None
 
     def close(self) -> None:
         """Stop the worker thread."""

@@ -165,7 +165,7 @@ def generate(out_dir: Path | str, config: SynthConfig, seed: int = 0, preset: st
 
 
 def output_frame(scene: Scene) -> LocalFrame:
-    """The ENU frame of the outputs: the scene's datum moved off the ground (terrain_height_m)."""
+    """Return the ENU frame of the outputs: the scene's datum moved by -terrain_height_m."""
     d = scene.datum
     return LocalFrame(Datum(d.lat_deg, d.lon_deg, d.alt_m - scene.config.terrain_height_m))
 
@@ -210,7 +210,8 @@ def _write_world_json(out_dir: Path, scene: Scene, samples: List[CameraSample], 
         'utm_epsg': epsg, 'preset': preset, 'seed': scene.seed,
         'satellite': 'satellite.tif', 'satellite_m_per_px': cfg.satellite_m_per_px,
         'satellite_appearance_change': cfg.satellite_appearance_change,
-        'images_dir': 'images', 'frames': 'frames.csv', 'ground_height_m': GROUND_HEIGHT_M + cfg.terrain_height_m,
+        'images_dir': 'images', 'frames': 'frames.csv',
+        'ground_height_m': GROUND_HEIGHT_M + cfg.terrain_height_m,
         'bags': {k: v for k, v in BAG_DIRS.items()} if bags else {},
         'vehicles': vehicles, 'generator': 'cvdsfm synth', 'config': to_dict(cfg),
         'scene': scene.to_json(),
