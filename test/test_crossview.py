@@ -293,3 +293,29 @@ def test_cli_locate_json_and_exit_3(ortho_tile, tmp_path, capsys):
                '--format', 'json'])
     out = json.loads(capsys.readouterr().out)
     assert rc == 3 and 'error' in out
+
+
+def test_cli_locate_takes_the_focal_from_exif(capsys):
+    """Check: a real DJI photo without --focal-px is located with its EXIF focal.
+
+    Measured before: refused, "homography scale 1.96x the altitude/focal prediction" (the
+    default f = 1.2 max(W, H) is twice the camera's). Its EXIF GPS lies 1-2 m from the
+    orthophoto's georeference (the data's README).
+    """
+    from cvdsfm_ros.cli import main
+    from cvdsfm_ros.core.exif import focal_px_from_exif
+    image = SET / 'images' / 'DJI_0025.JPG'
+    if not image.exists():
+        pytest.skip(f'shared data absent: {image}')
+    fx, source = focal_px_from_exif(image, 960)
+    assert source == 'EXIF FocalLengthIn35mmFilm' and fx == pytest.approx(20 / 36 * 960)
+    rc = main(['locate', str(image), '--tile', str(ORTHO), '--gps', '46.842774,-91.993826',
+               '--altitude', '40', '--datum', f'{DATUM.lat_deg},{DATUM.lon_deg}',
+               '--format', 'json'])
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert rc == 0, out
+    assert 'from EXIF FocalLengthIn35mmFilm' in captured.err
+    e, n, _ = LocalFrame(DATUM).lla_to_enu(46.842773861, -91.993825944, 198.509)
+    assert math.hypot(out['x_m'] - float(e), out['y_m'] - float(n)) < 4.0
+    assert focal_px_from_exif(Path(__file__), 100) == (None, 'no EXIF (UnidentifiedImageError)')

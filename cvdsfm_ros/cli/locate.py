@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Optional, Tuple
 
@@ -44,8 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--kind', choices=('ground', 'aerial'), default='aerial')
     parser.add_argument('--estimator', default=None,
                         help='registry name (default: the training-free one for --kind)')
-    parser.add_argument('--focal-px', type=float, help='focal length in pixels '
-                        '(default 1.2 * max(H, W))')
+    parser.add_argument('--focal-px', type=float, help='focal length in pixels (default: '
+                        'from EXIF, else 1.2 * max(H, W))')
     parser.add_argument('--checkpoint', help="weights for --estimator learned")
     parser.add_argument('--datum', help='ENU origin LAT,LON (default: the tile centre)')
     parser.add_argument('--tile-size', type=int, default=1024, help='crop side limit, px')
@@ -109,8 +110,16 @@ def run(args) -> int:
     except TileError as e:
         raise CliError(str(e)) from None
     h, w = img.shape[:2]
-    intr = Intrinsics(w, h, args.focal_px, args.focal_px, w / 2, h / 2) if args.focal_px \
-        else Intrinsics.default_for(w, h)
+    focal, focal_source = args.focal_px, '--focal-px'
+    if not focal:
+        from cvdsfm_ros.core.exif import focal_px_from_exif
+        focal, focal_source = focal_px_from_exif(args.image, w)
+    if focal:
+        intr = Intrinsics(w, h, focal, focal, w / 2, h / 2)
+    else:
+        intr = Intrinsics.default_for(w, h)
+        focal_source += ': f = 1.2 max(W, H)'
+    print(f'focal {intr.fx_px:.1f} px from {focal_source}', file=sys.stderr)
     name = args.estimator or ('aerial_homography' if args.kind == 'aerial'
                               else 'ground_bev_correlation')
     config = LearnedConfig(checkpoint_path=args.checkpoint) if name == 'learned' else None
