@@ -53,17 +53,12 @@ class DemRaster:
 
     def __init__(self, path: Path | str, frame: LocalFrame, sigma_m: float = 0.5,
                  vertical_offset_m: float = 0.0) -> None:
-        import rasterio
+        from cvdsfm_ros.core.tiles import open_georeferenced
         self.path = Path(path)
         self.frame = frame
         self.sigma_m = float(sigma_m)
         self.offset_m = float(vertical_offset_m)
-        try:
-            self._ds = rasterio.open(self.path)
-        except (rasterio.errors.RasterioIOError, OSError) as e:
-            raise TerrainError(f'cannot open DEM {self.path}: {e}') from None
-        if self._ds.crs is None:
-            raise TerrainError(f'DEM {self.path} has no CRS (not georeferenced)')
+        self._ds = open_georeferenced(self.path, 'DEM', TerrainError)
         self.crs = self._ds.crs.to_string()
         self._data = self._ds.read(1, masked=True).astype(np.float64).filled(np.nan)
         self._inv = ~self._ds.transform

@@ -18,7 +18,7 @@ import logging
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -94,6 +94,18 @@ class Tile:
                 & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5))
 
 
+def open_georeferenced(path: Path, what: str, error: type) -> Any:
+    """Open a raster with rasterio; ``error(message)`` when unreadable or without a CRS."""
+    try:
+        ds = rasterio.open(path)
+    except (rasterio.errors.RasterioIOError, OSError) as e:
+        raise error(f'cannot open {what} {path}: {e}') from None
+    if ds.crs is None:
+        ds.close()
+        raise error(f'{what} {path} has no CRS (not georeferenced)')
+    return ds
+
+
 def enu_crs_string(frame: LocalFrame) -> str:
     """PROJ string of the ENU plane at the datum (orthographic on WGS84, exact on the surface)."""
     d = frame.datum
@@ -108,12 +120,7 @@ class GeoRaster:
         self.frame = local_frame
         self.cache_size = int(cache_size)
         self._cache: 'OrderedDict[tuple, Tile]' = OrderedDict()
-        try:
-            self._ds = rasterio.open(self.path)
-        except (rasterio.errors.RasterioIOError, OSError) as e:
-            raise TileError(f'cannot open raster {self.path}: {e}') from None
-        if self._ds.crs is None:
-            raise TileError(f'raster {self.path} has no CRS (not georeferenced)')
+        self._ds = open_georeferenced(self.path, 'raster', TileError)
         self.crs = self._ds.crs.to_string()
         self._inv = ~self._ds.transform
         self._bands = self._rgb_bands()
