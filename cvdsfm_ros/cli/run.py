@@ -153,7 +153,7 @@ class _Stop:
         self.previous = None
         try:
             self.previous = signal.signal(signal.SIGTERM, self._raise)
-        except ValueError:  # not the main thread (cvdsfm compare in a thread): leave it
+        except ValueError:  # not the main thread: signals stay as they are
             pass
         return self
 
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the pipeline over the dataset in time order."""
     from tqdm import tqdm
 
-    from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
+    from cvdsfm_ros.core.pipeline import LocalizationPipeline, PipelineConfig
     from cvdsfm_ros.core.runstore import RunStore
     from cvdsfm_ros.core.terrain import TerrainError
     progress = None
@@ -199,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
     store = RunStore(args.out)
     failures = [] if progress is None else list(progress.get('failures', []))
     done = [] if progress is None else list(progress.get('done', []))
-    failed_names = {f['image'] for f in failures}
+    # images that failed as a whole (not those that only lost their cross-view prior)
+    failed_names = {f['image'] for f in failures if f['stage'] != 'crossview'}
     cached = 0
     every = max(1, int(getattr(args, 'checkpoint_every', 10) or 10))
     t0 = time.perf_counter()
@@ -216,7 +217,10 @@ def run(args: argparse.Namespace) -> int:
                     continue
                 front = store.load_frontend(f.name, args.features) if f.name in done else None
                 cached += front is not None
-                err = _process_one(pipe, ds, f, args, front, ImageInput)
+                err = _process_one(pipe, ds, f, args, front)
+                failures += [{'image': str(i), 'stage': s, 'error': m}
+                             for i, s, m in pipe.failures]
+                pipe.failures.clear()  # recorded with this image (and its checkpoint)
                 if err is not None:
                     failures.append(err)
                     failed_names.add(f.name)
@@ -233,9 +237,6 @@ def run(args: argparse.Namespace) -> int:
             print(f'cvdsfm run: interrupted ({interrupted}) after {len(done)} of {len(frames)} '
                   f'images; writing what there is (cvdsfm run --resume {args.out} continues)',
                   file=sys.stderr)
-    for stage, image, msg in ((s, i, m) for i, s, m in pipe.failures):
-        if not any(x['image'] == image and x['stage'] == stage for x in failures):
-            failures.append({'image': str(image), 'stage': stage, 'error': msg})
     seconds = time.perf_counter() - t0
     state['finished'] = interrupted is None
     rc = _write_outputs(pipe, ds, frames, args.out, seconds, gps_text, args,
@@ -244,8 +245,9 @@ def run(args: argparse.Namespace) -> int:
     return 130 if interrupted else rc
 
 
-def _process_one(pipe, ds, f, args, front, image_input) -> dict | None:
+def _process_one(pipe, ds, f, args, front) -> dict | None:
     """Take one image through the pipeline; return the failure record when it fails."""
+    from cvdsfm_ros.core.pipeline import ImageInput
     path = ds.image_path(f)
     try:
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR) if front is None else None
@@ -257,7 +259,7 @@ def _process_one(pipe, ds, f, args, front, image_input) -> dict | None:
         elif f.gps_enu_m is not None:
             sigma = args.gps_sigma or max(args.gps_noise, 3.0)
         image = bgr[..., ::-1].copy() if bgr is not None else None
-        pipe.process(image_input(
+        pipe.process(ImageInput(
             image_id=f.name, vehicle=f.vehicle, kind=f.kind, stamp_ns=f.stamp_ns,
             image=image, intrinsics=f.intrinsics, gps_enu_m=f.gps_enu_m,
             gps_sigma_m=sigma, heading_rad=f.heading_rad, heading_sigma_rad=f.heading_sigma_rad,
@@ -295,14 +297,11 @@ def _estimates(pipe, frames, with_cov: bool | None = None) -> list:
 
 def _write_poses(estimates, out: Path) -> None:
     """poses.csv and poses.tum, each replaced atomically."""
-    import tempfile
-
     from cvdsfm_ros.core.poses_io import write_poses_csv, write_poses_tum
-    from cvdsfm_ros.core.runstore import write_atomic
-    with tempfile.TemporaryDirectory(dir=out, prefix='.poses.') as tmp:
-        for name, writer in (('poses.csv', write_poses_csv), ('poses.tum', write_poses_tum)):
-            writer(estimates, Path(tmp) / name)
-            write_atomic(out / name, (Path(tmp) / name).read_bytes())
+    from cvdsfm_ros.core.runstore import atomic_path
+    for name, writer in (('poses.csv', write_poses_csv), ('poses.tum', write_poses_tum)):
+        with atomic_path(out / name) as tmp:
+            writer(estimates, tmp)
 
 
 def _checkpoint(pipe, frames, out: Path, store, state: dict) -> None:

@@ -310,8 +310,9 @@ def _load_real(root: Path, cfg: RealSetConfig) -> Dataset:
             logger.warning('%s: CSV ENU differs from LocalFrame(lat, lon, alt) by up to %.3f m',
                            path, diff)
         enu = csv_enu
-    frames = [_real_frame(i, r, enu[i], cfg) for i, r in enumerate(rows)]
-    _say_intrinsics(path, rows)
+    cameras = [intrinsics_of_row(r, cfg) for r in rows]
+    frames = [_real_frame(i, r, enu[i], cameras[i][0], cfg) for i, r in enumerate(rows)]
+    _say_intrinsics(path, [src for _, src in cameras])
     _exact_poses(root / 'poses.json', frames)
     used = set()
     for f in frames:  # EXIF time has 1 s resolution: keep stamps distinct, 1 ns apart
@@ -346,10 +347,9 @@ def intrinsics_of_row(r: Dict[str, str], cfg: RealSetConfig = RealSetConfig()
     return None, 'none (f = 1.2 max(W, H), refined)'
 
 
-def _say_intrinsics(path: Path, rows: List[Dict[str, str]]) -> None:
+def _say_intrinsics(path: Path, sources: List[str]) -> None:
     counts: Dict[str, int] = {}
-    for r in rows:
-        src = intrinsics_of_row(r)[1]
+    for src in sources:
         counts[src] = counts.get(src, 0) + 1
     logger.info('%s: camera intrinsics from %s', path.parent.name,
                 ', '.join(f'{k} ({v} images)' for k, v in counts.items()))
@@ -385,20 +385,18 @@ def _exact_poses(path: Path, frames: List[Frame]) -> None:
     logger.debug('%s: exact poses of %d images', path, n)
 
 
-def _real_frame(i: int, r: Dict[str, str], enu: np.ndarray, cfg: RealSetConfig) -> Frame:
+def _real_frame(i: int, r: Dict[str, str], enu: np.ndarray, intr: Optional[Intrinsics],
+                cfg: RealSetConfig) -> Frame:
     rel = _opt(r, 'xmp_RelativeAltitude')
     if rel is None:
         rel = _opt(r, 'RelativeAltitude')
     aerial = rel is not None and rel >= cfg.aerial_min_agl_m
     kind_col = (r.get('kind') or '').strip()
-    vehicle = cfg.aerial_vehicle if aerial else cfg.ground_vehicle
     if kind_col:  # the set names each image's platform: one vehicle (and camera) per kind
         aerial = kind_col != GROUND
-        if kind_col not in (GROUND, AERIAL, 'drone'):
-            vehicle = f'{kind_col}0'
-        else:
-            vehicle = cfg.aerial_vehicle if aerial else cfg.ground_vehicle
-    intr, _ = intrinsics_of_row(r, cfg)
+    vehicle = cfg.aerial_vehicle if aerial else cfg.ground_vehicle
+    if kind_col not in ('', GROUND, AERIAL, 'drone'):
+        vehicle = f'{kind_col}0'
     yaw = None
     for key in ('xmp_GimbalYawDegree', 'xmp_FlightYawDegree', 'GimbalYawDegree',
                 'FlightYawDegree'):

@@ -115,21 +115,20 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
     A ground view carries too little of the scene for a search over a whole raster, so a
     ground image without a coarse position gets no estimate rather than a slow, unreliable one.
     """
-    from cvdsfm_ros.core.crossview import CrossViewEstimate
+    from cvdsfm_ros.core.crossview import DEFAULT_FOR_KIND, CrossViewEstimate
     if kind == 'ground' and gps_xy_m is None:
         return CrossViewEstimate.invalid('ground image without a coarse position (GPS)',
                                          'ground_bev_correlation')
     from cvdsfm_ros.core.tiles import OFF_RASTER, OffRasterError
-    name = 'aerial_homography' if kind == 'aerial' else 'ground_bev_correlation'
+    name = getattr(estimator, 'name', None) or DEFAULT_FOR_KIND.get(kind, '')
     try:
         tile = get_tile(gps_xy_m, gps_sigma_m)
     except OffRasterError as e:
-        return CrossViewEstimate.invalid(f'no estimate: {OFF_RASTER} ({e})',
-                                         getattr(estimator, 'name', name))
+        return CrossViewEstimate.invalid(f'no estimate: {OFF_RASTER} ({e})', name)
     if tile.valid_fraction < min_tile_valid_fraction:
         return CrossViewEstimate.invalid(
             f'no estimate: {OFF_RASTER} (the crop holds {100 * tile.valid_fraction:.1f}% '
-            f'raster data)', getattr(estimator, 'name', name))
+            f'raster data)', name)
     h, w = image.shape[:2]
     intr = intrinsics or Intrinsics.default_for(w, h)
     return estimator.estimate(image, intr, tile, kind, gps_xy_m=gps_xy_m,
@@ -177,22 +176,6 @@ def attach_gps(prior: Any, gps_enu_m: Optional[np.ndarray], gps_sigma_m: Optiona
     return prior
 
 
-def terrain_model(frame: LocalFrame, mapper_config: Any, dem_path: str = '',
-                  dem_sigma_m: float = 0.5) -> Any:
-    """Build a run's terrain model: an optional DEM, heights from the data, a default."""
-    from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
-    dem = DemRaster(dem_path, frame, dem_sigma_m) if dem_path else None
-    c = mapper_config
-    return TerrainModel(c.ground_height_m, 0.0, dem, c.terrain_radius_m, c.terrain_floor_sigma_m)
-
-
-def height_above_terrain(terrain: Any, enu_m: np.ndarray) -> Optional[float]:
-    """Height of an ENU position above the terrain under it (None when not above it)."""
-    t = terrain.height(np.asarray(enu_m[:2], float))
-    h = float(enu_m[2]) - t.height_m
-    return h if h > 0 else None
-
-
 class LocalizationPipeline:
     """Register images one by one into a geo-referenced incremental map."""
 
@@ -207,9 +190,10 @@ class LocalizationPipeline:
         self.frame = frame
         self.features = get_pipeline(config.features, feature_config or FeatureConfig())
         self.pair_cfg = pair_config or PairConfig()
-        mcfg = mapper_config or MapperConfig()
-        self.terrain = terrain_model(frame, mcfg, config.dem_path, config.dem_sigma_m)
-        self.mapper = Mapper(mcfg, self.terrain)
+        from cvdsfm_ros.core.terrain import DemRaster
+        dem = DemRaster(config.dem_path, frame, config.dem_sigma_m) if config.dem_path else None
+        self.mapper = Mapper(mapper_config or MapperConfig(), dem)
+        self.terrain = self.mapper.terrain  # the mapper's: GPS altitudes become its samples
         self.raster = None
         self.estimator = None
         if config.use_crossview_prior and raster_path:
@@ -233,7 +217,7 @@ class LocalizationPipeline:
         use = self.cfg.use_gps and item.gps_enu_m is not None
         altitude = item.altitude_agl_m
         if altitude is None and use and item.kind == 'aerial' and len(item.gps_enu_m) >= 3:
-            altitude = height_above_terrain(self.terrain, item.gps_enu_m)
+            altitude = self.terrain.height_above(item.gps_enu_m)
         return estimate_prior(
             self.estimator, lambda c, s: crop_for(self.raster, c, s, self.cfg), item.image,
             item.intrinsics, item.kind,

@@ -151,6 +151,11 @@ class TerrainModel:
             return est
         return self.default if use_default else None
 
+    def height_above(self, enu_m) -> Optional[float]:
+        """Height of an ENU position above the terrain under it (None when not above it)."""
+        h = float(enu_m[2]) - self.height((float(enu_m[0]), float(enu_m[1]))).height_m
+        return h if h > 0 else None
+
     def _from_samples(self, x: float, y: float,
                       exclude: Optional[Hashable]) -> Optional[TerrainHeight]:
         vals = [v for k, v in self._samples.items() if k != exclude]

@@ -193,8 +193,7 @@ class CrossViewPriorNode(Node):
                 self.terrain.add_sample(key, xy, float(enu_m[2]) - self.cfg.ground_camera_height_m,
                                         3.0)
             return None
-        h = float(enu_m[2]) - self.terrain.height(xy).height_m
-        return h if h > 0 else None
+        return self.terrain.height_above(enu_m)
 
     def close(self) -> None:
         """Stop the worker thread."""

@@ -37,7 +37,7 @@ from cvdsfm_ros.core.mapping.config import MapperConfig
 from cvdsfm_ros.core.mapping.graph import FactorBuilder, FactorSpec, Graph
 from cvdsfm_ros.core.mapping.tracks import (Tracks, feat, max_ray_angle_deg, project,
                                             projection_matrix, triangulate)
-from cvdsfm_ros.core.terrain import TerrainModel
+from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
 from cvdsfm_ros.core.types import AERIAL, KINDS, Intrinsics
 
 LOG = logging.getLogger(__name__)
@@ -118,12 +118,12 @@ class Mapper:
     """Incremental SfM with cross-view priors on GTSAM iSAM2 (see the module docstring)."""
 
     def __init__(self, config: Optional[MapperConfig] = None,
-                 terrain: Optional[TerrainModel] = None) -> None:
-        """Create an empty map; ``terrain`` (with a DEM, say) replaces the data-only model."""
+                 dem: Optional[DemRaster] = None) -> None:
+        """Create an empty map; terrain heights from ``dem`` first, where it covers."""
         self.cfg = config or MapperConfig()
         c = self.cfg
-        self.terrain = terrain if terrain is not None else TerrainModel(
-            c.ground_height_m, 0.0, None, c.terrain_radius_m, c.terrain_floor_sigma_m)
+        self.terrain = TerrainModel(c.ground_height_m, 0.0, dem, c.terrain_radius_m,
+                                    c.terrain_floor_sigma_m)
         self.builder = FactorBuilder(c.pixel_sigma_px, c.huber_k)
         self.graph = Graph(self.builder, c.relinearize_threshold, c.relinearize_skip,
                            c.max_rebuilds_per_step, c.post_updates,
