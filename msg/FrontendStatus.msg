@@ -9,6 +9,8 @@ uint32 frames_received
 uint32 frames_processed
 uint32 frames_dropped
 uint32 frames_rejected
+# Fixes and camera infos rejected as bad input.
+uint32 inputs_rejected
 # Frames waiting in the queue now, and its capacity.
 uint32 queue_depth
 uint32 queue_capacity

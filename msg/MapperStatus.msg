@@ -14,6 +14,12 @@ uint32 landmarks
 float64 mean_reprojection_error_px
 # Wall time of the last optimizer update, seconds.
 float64 last_update_s
+# Inputs dropped as bad (features, matches, priors, fixes), and unexpected internal errors
+# (each logged with its traceback, once per kind); both stay 0 on clean data.
+uint32 inputs_rejected
+uint32 errors
+# The newest internal error, empty when none.
+string last_error
 # One word: "waiting", "initializing", "mapping", "degraded" or "not_built".
 string state
 # Human-readable detail of the state.

@@ -249,6 +249,91 @@ def test_play_loop_clock_and_stop(tmp_path: Path) -> None:
     assert min(sink.clocks) >= T0_NS and max(sink.clocks) <= rows[-1][1]
 
 
+def _stamp_ns(data: bytes, msgtype: str) -> int:
+    """Header stamp of a CDR message, in nanoseconds."""
+    stamp = _typestore().deserialize_cdr(data, msgtype).header.stamp
+    return stamp.sec * 10**9 + stamp.nanosec
+
+
+def test_shift_header_stamp(tmp_path: Path) -> None:
+    """Only the leading header's stamp moves, with nanosecond carry, in either byte order."""
+    from cvdsfm_ros.nodes.bag_player import shift_header_stamp
+    rows = write_bag(tmp_path / 'bag', 'mcap', n=2, own=False)
+    data = [d for t, _, d in rows if t == '/cam/image'][1]
+    before = _stamp_ns(data, 'sensor_msgs/msg/Image')
+    for shift in (1, 999_999_999, 3 * 10**9 + 7, -before + 1):
+        out = shift_header_stamp(data, shift)
+        assert _stamp_ns(out, 'sensor_msgs/msg/Image') == before + shift
+        assert out[:4] == data[:4] and out[12:] == data[12:]
+    assert shift_header_stamp(data, 0) is data
+    big = b'\x00\x00\x00\x00' + (5).to_bytes(4, 'big') + (999_999_999).to_bytes(4, 'big')
+    assert shift_header_stamp(big, 2)[4:12] == (6).to_bytes(4, 'big') + (1).to_bytes(4, 'big')
+    with pytest.raises(BagError, match='int32'):
+        shift_header_stamp(data, 2**31 * 10**9)
+    with pytest.raises(BagError, match='encapsulation'):
+        shift_header_stamp(b'\x00\x03' + data[2:], 1)
+
+
+def test_leads_with_header() -> None:
+    """Image and NavSatFix start with a header; /clock's message does not."""
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import Image, NavSatFix
+
+    from cvdsfm_ros.nodes.bag_player import leads_with_header
+    assert leads_with_header(Image) and leads_with_header(NavSatFix)
+    assert not leads_with_header(Clock)
+
+
+def test_play_loop_shifts_stamps(tmp_path: Path) -> None:
+    """Each pass moves header stamps one period further; record order and schedule unchanged."""
+    from cvdsfm_ros.nodes.bag_player import LoopShiftingReader
+    rows = write_bag(tmp_path / 'bag', 'mcap', n=4, own=False)
+    gap_ns = 20_000_000
+    cfg = PlayConfig(rate=4.0, loop=True, loop_pause_s=gap_ns / 1e9 / 4.0, clock=True,
+                     clock_rate_hz=500.0)
+    sink = _Sink()
+    stop = threading.Event()
+    with BagReader(tmp_path / 'bag') as r:
+        period_ns = r.end_ns - r.start_ns + gap_ns
+        shifting = LoopShiftingReader(r, period_ns, ['/cam/image', '/gps/fix'])
+        sink.clock = lambda ns: sink.clocks.append(shifting.clock_ns(ns))
+        timer = threading.Timer(0.35, stop.set)  # a pass: (150 ms + 20 ms) / 4 = 42.5 ms
+        timer.start()
+        stats = play(shifting, cfg, sink, stop)
+        timer.cancel()
+    assert stats.iteration >= 3 and shifting.passes == stats.iteration + 1
+    n = len(rows)
+    got = [d for _, _, d in sink.msgs]
+    assert len(got) >= 3 * n
+    types = {'/cam/image': 'sensor_msgs/msg/Image', '/gps/fix': 'sensor_msgs/msg/NavSatFix'}
+    for k in range(3):
+        for (topic, _, data), out in zip(rows, got[k * n:(k + 1) * n]):
+            if topic in types:
+                assert _stamp_ns(out, types[topic]) == _stamp_ns(data, types[topic]) + \
+                    k * period_ns
+            else:  # not selected: unchanged
+                assert out == data
+    clocks = sink.clocks
+    assert len(clocks) > 10 and clocks == sorted(clocks)  # /clock never goes back
+    assert clocks[0] == T0_NS and clocks[-1] > rows[-1][1] + 2 * period_ns
+
+
+def test_cli_shift_stamps_needs_loop(tmp_path: Path) -> None:
+    """--shift-stamps-per-loop without --loop is refused before any middleware starts."""
+    import argparse
+
+    from cvdsfm_ros.cli import CliError
+    from cvdsfm_ros.cli import play as play_cli
+    parser = argparse.ArgumentParser()
+    play_cli.add_arguments(parser)
+    with pytest.raises(CliError, match='needs --loop'):
+        play_cli.run(parser.parse_args([str(tmp_path), '--shift-stamps-per-loop']))
+    args = parser.parse_args([str(tmp_path), '--loop', '--shift-stamps-per-loop',
+                              '--loop-gap', '0.5'])
+    params = {p.name: p.value for p in play_cli.parameter_overrides(args)}
+    assert params['shift_stamps_per_loop'] is True and params['loop_gap_s'] == 0.5
+
+
 def _corrupt(path: Path, how: str) -> Path:
     """Damage a fresh bag in ``path`` and return the path to hand to the reader."""
     if how.startswith('mcap'):

@@ -188,8 +188,8 @@ def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
     from sensor_msgs.msg import CameraInfo, Image
 
     from cvdsfm_ros.core.dataset_io import load_dataset
-    from cvdsfm_ros.msg import CrossViewPrior
-    from cvdsfm_ros.nodes.common import POSE_QOS, RELIABLE_QOS
+    from cvdsfm_ros.msg import CameraPose, CrossViewPrior
+    from cvdsfm_ros.nodes.common import RELIABLE_QOS
     from cvdsfm_ros.nodes.conversions import image_to_msg
     ds = load_dataset(tiny_world)
     d = json.loads((tiny_world / 'world.json').read_text())['datum']
@@ -206,17 +206,15 @@ def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
         node = rclpy.create_node('cross_view_prior_test')
         got = []
         node.create_subscription(CrossViewPrior, 'cross_view/prior', got.append, RELIABLE_QOS)
-        pubs, infos, poses = {}, {}, {}
+        pubs, infos = {}, {}
+        cam_poses = node.create_publisher(CameraPose, 'localization/camera_poses', RELIABLE_QOS)
         for f in (ground, drone):
             v = f.vehicle
             pubs[v] = node.create_publisher(Image, f'/{v}/image', qos_profile_sensor_data)
             infos[v] = node.create_publisher(CameraInfo, f'/{v}/camera_info',
                                              qos_profile_sensor_data)
-            poses[v] = node.create_publisher(
-                type(_pose_msg(np.eye(4), 1.0, 0.1, Time())), f'/{v}/localization/pose',
-                POSE_QOS)
         deadline = time.monotonic() + 60
-        while any(p.get_subscription_count() == 0 for p in pubs.values()) and \
+        while any(p.get_subscription_count() == 0 for p in (*pubs.values(), cam_poses)) and \
                 time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.1)
 
@@ -241,7 +239,10 @@ def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
         for f, sec in ((ground, 101), (drone, 102)):
             T = np.array(f.T_map_cam, float)
             T[:2, 3] += rng.normal(0.0, 2.0, 2)
-            poses[f.vehicle].publish(_pose_msg(T, 2.0, 0.05, Time(sec=sec)))
+            cam_pose = CameraPose(vehicle=f.vehicle, image_id=f'{f.vehicle}/{sec}')
+            m = _pose_msg(T, 2.0, 0.05, Time(sec=sec))
+            cam_pose.header, cam_pose.pose = m.header, m.pose
+            cam_poses.publish(cam_pose)
         end = time.monotonic() + 2.0
         while time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.05)

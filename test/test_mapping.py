@@ -328,6 +328,32 @@ def test_image_without_matches_is_prior_only(full_run):
     assert np.all(np.linalg.eigvalsh(r.cov6) > 0)
 
 
+def test_step_errors_are_counted_and_logged_once_per_kind(full_run, caplog):
+    """Clean data: no errors. A fault inside step(): counted, traceback logged once, state kept."""
+    m, prob, _ = full_run
+    assert m.status()['errors'] == 0 and m.status()['last_error'] == ''
+    before = dict(m.poses())
+
+    def broken(res):
+        raise RuntimeError('injected fault')
+
+    m2 = Mapper(MapperConfig())
+    feed(m2, Problem(prob.images[:8], prob.priors,
+                     [x for x in prob.matches if max(x[:2]) < 8], prob.T_gt, prob.points))
+    n = len(m2.poses())
+    m2._place_prior_only = broken
+    with caplog.at_level('ERROR', logger='cvdsfm_ros'):
+        for _ in range(3):
+            m2.step()
+    st = m2.status()
+    assert st['errors'] == 3 and 'injected fault' in st['last_error']
+    assert 'broken' in st['last_error']  # where it happened
+    logged = [r for r in caplog.records if 'first of its kind' in r.getMessage()]
+    assert len(logged) == 1 and logged[0].exc_info is not None
+    assert len(m2.poses()) == n
+    assert m.poses().keys() == before.keys()
+
+
 def test_variant_a_local_map_then_sim3():
     """Without prior factors: a local map, Sim(3)-aligned to the priors for output."""
     prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=1)

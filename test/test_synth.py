@@ -206,7 +206,7 @@ def test_bags_hold_the_folder(world):
         for (key, img), (_, info), (_, fix), r in zip(images, infos, fixes, rows):
             want = read_rgb(world / 'images' / r['name'])
             assert img.encoding == 'rgb8' and img.header.frame_id == f'{r["vehicle"]}' \
-                '_camera_optical'
+                '/camera_optical'
             got = np.asarray(img.data, np.uint8).reshape(img.height, img.width, 3)
             assert np.array_equal(got, want)
             assert np.allclose(info.k.reshape(3, 3), [[r['fx_px'], 0, r['cx_px']],

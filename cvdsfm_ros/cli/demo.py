@@ -66,6 +66,9 @@ def _params(world: Path, args: argparse.Namespace, path: Path) -> Path:
     common = {'datum.lat_deg': float(datum['lat_deg']), 'datum.lon_deg': float(datum['lon_deg']),
               'datum.alt_m': float(datum['alt_m']),
               'vehicles.names': list(vehicles), 'vehicles.kinds': list(vehicles.values())}
+    mounts = [meta.get('vehicles', {}).get(v, {}).get('camera_mount_rpy_deg') for v in vehicles]
+    if all(mounts):
+        common['vehicles.camera_mount_rpy_deg'] = [float(x) for m in mounts for x in m]
     raster = str((world / meta.get('satellite', 'satellite.tif')).resolve())
     doc = {
         '/**': {'ros__parameters': common},

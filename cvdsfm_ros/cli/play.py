@@ -34,6 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('bag', help='rosbag2 directory, or a bare .mcap / .db3 file')
     parser.add_argument('--rate', type=float, default=1.0, help='speed factor (default 1)')
     parser.add_argument('--loop', action='store_true', help='replay again and again')
+    parser.add_argument('--shift-stamps-per-loop', action='store_true',
+                        help='with --loop: move header stamps and /clock by the bag duration '
+                        'plus --loop-gap on every pass, so each pass brings new messages')
+    parser.add_argument('--loop-gap', type=float, default=1.0, metavar='S',
+                        help='with --shift-stamps-per-loop: bag time between two passes '
+                        '(default 1)')
     parser.add_argument('--start-offset', type=float, default=0.0, metavar='S',
                         help='start S seconds into the bag')
     parser.add_argument('--topics', nargs='+', default=[], metavar='T',
@@ -73,6 +79,8 @@ def parameter_overrides(args: argparse.Namespace) -> List['object']:
         Parameter('start_delay_s', t.DOUBLE, float(args.start_delay)),
         Parameter('progress', t.BOOL, not args.quiet),
         Parameter('exit_when_done', t.BOOL, True),
+        Parameter('shift_stamps_per_loop', t.BOOL, bool(args.shift_stamps_per_loop)),
+        Parameter('loop_gap_s', t.DOUBLE, float(args.loop_gap)),
     ]
     for name in ('topics', 'exclude', 'remap'):
         values = list(getattr(args, name))
@@ -86,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
     from cvdsfm_ros.core.bag import BagError, parse_remaps
     from cvdsfm_ros.core.config import ConfigError
 
+    if args.shift_stamps_per_loop and not args.loop:
+        raise CliError('--shift-stamps-per-loop needs --loop')
     try:
         parse_remaps(args.remap)  # fail on syntax before starting any middleware
     except BagError as e:

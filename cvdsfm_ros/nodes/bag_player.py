@@ -4,24 +4,32 @@ Messages are never deserialized: each recorded CDR buffer goes to ``Publisher.pu
 A publisher still needs its message class, resolved from the recorded type name; topics whose
 type's Python package is not importable are skipped with a warning. With ``clock`` the bag time
 goes out on /clock so nodes with ``use_sim_time`` follow the bag.
+
+With ``loop`` and ``shift_stamps_per_loop`` every pass continues the timeline of the one before:
+pass ``i`` publishes each header stamp, and the bag time on /clock, moved by ``i`` times (the
+played span plus ``loop_gap_s``), so downstream nodes see new images on every pass. Only a
+header that is a message's first field is moved (Image, CameraInfo, NavSatFix, ...); headers
+nested deeper (e.g. in tf2_msgs/TFMessage) go out unchanged.
 """
 
 from __future__ import annotations
 
 import importlib
+import struct
 import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, TypeVar
+from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, TypeVar
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from cvdsfm_ros.core.bag import (BagError, BagReader, PlaybackStats, PlayConfig, Schedule,
-                                 format_progress, make_topic_filter, parse_remaps, play)
+from cvdsfm_ros.core.bag import (BagError, BagMessage, BagReader, PlaybackStats, PlayConfig,
+                                 Schedule, format_progress, make_topic_filter, parse_remaps,
+                                 play)
 from cvdsfm_ros.core.config import cfg_field, ConfigError
 from cvdsfm_ros.nodes.common import declare_config
 from cvdsfm_ros.nodes.configs import BagPlayerNodeConfig
@@ -47,6 +55,98 @@ class BagPlayerOptions:
                               max=600.0)
     exit_when_done: bool = _f(True, 'shut the node down when playback ends')
     progress: bool = _f(False, 'print a progress line on stderr')
+    shift_stamps_per_loop: bool = _f(False, 'with loop: move header stamps and /clock past the '
+                                     'previous pass on every pass')
+    loop_gap_s: float = _f(1.0, 'with shift_stamps_per_loop: bag time between two passes',
+                           min=0.001, max=3600.0)
+
+
+NS_PER_S = 1_000_000_000
+_CDR_PLAIN = (0x0000, 0x0001, 0x0006, 0x0007)  # CDR and plain XCDR2, big / little endian
+
+
+def shift_header_stamp(data: bytes, shift_ns: int) -> bytes:
+    """Return CDR ``data``, whose first field is a std_msgs/Header, with the stamp moved.
+
+    Raises BagError on an unsupported encapsulation or a stamp outside the int32 seconds range.
+    """
+    if shift_ns == 0:
+        return data
+    if len(data) < 12:
+        raise BagError(f'a {len(data)}-byte message cannot hold a header')
+    kind = int.from_bytes(data[:2], 'big')
+    if kind not in _CDR_PLAIN:
+        raise BagError(f'cannot shift the stamp of CDR encapsulation 0x{kind:04x}')
+    fmt = '<iI' if kind & 1 else '>iI'
+    sec, nanosec = struct.unpack_from(fmt, data, 4)
+    sec, nanosec = divmod(sec * NS_PER_S + nanosec + shift_ns, NS_PER_S)
+    if not -2**31 <= sec < 2**31:
+        raise BagError(f'shifted stamp {sec} s is out of the int32 range')
+    out = bytearray(data)
+    struct.pack_into(fmt, out, 4, sec, nanosec)
+    return bytes(out)
+
+
+def leads_with_header(msg_class: Any) -> bool:
+    """Whether the first field of the ROS message class is a std_msgs/Header."""
+    fields = iter(msg_class.get_fields_and_field_types().items())
+    first = next(fields, None)
+    return first is not None and first[1] == 'std_msgs/Header'
+
+
+class LoopShiftingReader:
+    """A BagReader whose every pass moves header stamps by ``period_ns`` more than the last.
+
+    :func:`play` reads one ``messages()`` iterator per pass; pass ``i`` yields the messages of
+    ``header_topics`` (recorded names) with their header stamp moved by ``i * period_ns``. The
+    record stamps stay as recorded, so the playback schedule is unchanged; :meth:`clock_ns`
+    turns the bag time of the pass being played into the shifted timeline for /clock.
+    """
+
+    def __init__(self, reader: BagReader, period_ns: int, header_topics: Iterable[str]) -> None:
+        if period_ns <= 0:
+            raise ValueError('period_ns must be positive')
+        self.reader = reader
+        self.period_ns = int(period_ns)
+        self.header_topics = frozenset(header_topics)
+        self.passes = 0
+        self._last_clock_ns: Optional[int] = None
+
+    def __getattr__(self, name: str) -> Any:
+        """Delegate everything else (topics, start_ns, end_ns, message_count) to the reader."""
+        if name == 'reader':  # not set yet: no recursion
+            raise AttributeError(name)
+        return getattr(self.reader, name)
+
+    @property
+    def offset_ns(self) -> int:
+        """Shift of the pass being played (0 before the first)."""
+        return max(self.passes - 1, 0) * self.period_ns
+
+    def clock_ns(self, bag_ns: int) -> int:
+        """Return the shifted time for /clock of ``bag_ns``, never earlier than the last one.
+
+        Between two passes the player's clock already wraps to the bag's start while the
+        pass count has not moved on yet: that instant keeps the last time.
+        """
+        t = bag_ns + self.offset_ns
+        if self._last_clock_ns is not None and t < self._last_clock_ns:
+            return self._last_clock_ns
+        self._last_clock_ns = t
+        return t
+
+    def messages(self, topics: Optional[Sequence[str]] = None,
+                 start_ns: Optional[int] = None) -> Iterator[BagMessage]:
+        """Yield one pass of messages, header stamps moved for this pass."""
+        shift = self.passes * self.period_ns
+        self.passes += 1
+        return self._shifted(self.reader.messages(topics, start_ns=start_ns), shift)
+
+    def _shifted(self, messages: Iterator[BagMessage], shift: int) -> Iterator[BagMessage]:
+        for msg in messages:
+            if shift and msg.topic in self.header_topics:
+                msg = msg._replace(data=shift_header_stamp(msg.data, shift))
+            yield msg
 
 
 def resolve_msg_class(msgtype: str) -> Any:
@@ -87,6 +187,7 @@ class BagPlayer(Node):
         remap = parse_remaps(cfg.remap)
         self._bag_pubs: Dict[str, Any] = {}
         playable: List[str] = []
+        with_header: List[str] = []
         for topic in self.reader.topics:
             if not accept(topic.name):
                 continue
@@ -106,21 +207,37 @@ class BagPlayer(Node):
             if out not in self._bag_pubs:
                 self._bag_pubs[out] = self.create_publisher(cls, out, qos)
             playable.append(topic.name)
+            if leads_with_header(cls):
+                with_header.append(topic.name)
         self._clock_pub = None
         if cfg.clock:
             from rosgraph_msgs.msg import Clock
             self._clock_msg = Clock()
             self._clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
+        shift = cfg.loop and opt.shift_stamps_per_loop
+        if opt.shift_stamps_per_loop and not cfg.loop:
+            self.get_logger().warning('shift_stamps_per_loop has no effect without loop')
         self.play_config = PlayConfig(
             rate=cfg.rate, loop=cfg.loop, start_offset_s=cfg.start_offset_s,
             topics=tuple(playable), exclude=(), remap=cfg.remap, clock=cfg.clock,
-            clock_rate_hz=opt.clock_rate_hz)
+            clock_rate_hz=opt.clock_rate_hz,
+            # the gap also passes in wall time, so shifted stamps keep pace with the clock
+            loop_pause_s=opt.loop_gap_s / cfg.rate if shift else 0.0)
+        self.shifter: Optional[LoopShiftingReader] = None
         if playable and self.reader.message_count:
             try:  # reject a start offset past the end before anything is published
-                Schedule.for_bag(self.reader.start_ns, self.reader.end_ns, self.play_config)
+                sched = Schedule.for_bag(self.reader.start_ns, self.reader.end_ns,
+                                         self.play_config)
             except BagError:
                 self.reader.close()
                 raise
+            if shift:
+                period_ns = sched.last_ns - sched.first_ns + int(round(opt.loop_gap_s * NS_PER_S))
+                self.shifter = LoopShiftingReader(self.reader, period_ns, with_header)
+                unchanged = sorted(set(playable) - set(with_header))
+                self.get_logger().info(
+                    f'shifting header stamps by {period_ns / NS_PER_S:.3f} s per loop'
+                    + (f'; no leading header, unchanged: {unchanged}' if unchanged else ''))
         if not playable:
             self.get_logger().error('no playable topic in the bag after selection')
             self.reader.close()
@@ -139,6 +256,8 @@ class BagPlayer(Node):
     def clock(self, stamp_ns: int) -> None:
         """Publish the bag time on /clock."""
         if self._clock_pub is not None:
+            if self.shifter is not None:
+                stamp_ns = self.shifter.clock_ns(stamp_ns)
             self._clock_msg.clock.sec = stamp_ns // 1_000_000_000
             self._clock_msg.clock.nanosec = stamp_ns % 1_000_000_000
             self._clock_pub.publish(self._clock_msg)
@@ -171,7 +290,8 @@ class BagPlayer(Node):
             self._wait_for_subscribers()
             self._stop.wait(self.options.start_delay_s)
             if not self._stop.is_set():
-                self.stats = play(self.reader, self.play_config, self, self._stop)
+                source = self.reader if self.shifter is None else self.shifter
+                self.stats = play(source, self.play_config, self, self._stop)
         except BagError as e:
             self.error = e
             if self._log_errors:

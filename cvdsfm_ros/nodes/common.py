@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
+import signal
+import threading
 import typing
 from typing import Any, Callable, Dict, List, Optional, Type, TypeVar
 
@@ -13,6 +16,7 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
@@ -28,6 +32,10 @@ LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 # A pose output in AMCL's style: KeepLast(1), reliable, transient local.
 POSE_QOS = LATCHED_QOS
+# Navigation measurements (one per image): reliable, transient local, a few deep so a burst of
+# images localized in one update all reach a subscriber.
+NAV_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
 # Derived data between our own nodes (features, matches, priors): reliable, deep queue.
 RELIABLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
@@ -142,21 +150,47 @@ def ns_to_stamp(ns: int) -> Any:
 
 
 def vehicle_topic(vehicle: str, name: str) -> str:
-    """Return a vehicle's absolute topic: ('drone0', 'image') -> '/drone0/image'."""
-    return '/' + '/'.join(p.strip('/') for p in (vehicle, name) if p.strip('/'))
+    """Return a vehicle's topic, relative to the node's namespace.
+
+    ('drone0', 'image') -> 'drone0/image': ``/drone0/image`` in the root namespace, moved to
+    ``/robotA/drone0/image`` by ``-r __ns:=/robotA``. A vehicle given absolute ('/drone0')
+    stays absolute.
+    """
+    parts = '/'.join(p.strip('/') for p in (vehicle, name) if p.strip('/'))
+    return '/' + parts if vehicle.startswith('/') else parts
 
 
 def run_node(node_factory: Callable[[], Node], args: Optional[List[str]] = None,
              threads: int = 2) -> int:
-    """Run a node the standard way: init, spin, stop on Ctrl-C or external shutdown, clean up."""
-    rclpy.init(args=args)
+    """Run a node the standard way: init, spin, stop on SIGINT / SIGTERM, clean up, exit 0.
+
+    The signals are handled here, not by rclpy: some native libraries (glog, loaded with
+    pycolmap) install a SIGTERM handler of their own that prints a stack trace and kills the
+    process before the node could save its state. After the node is built (every library
+    loaded) SIGINT and SIGTERM get one Python handler that asks the spin loop to stop; the node's
+    ``close()`` (stop workers, save) runs, then the process exits with status 0. A second signal
+    while stopping is ignored; the stop itself is bounded by the node's own timeouts.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     status = 0
+    stop = threading.Event()
+    executor = None
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
     try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _on_signal)
         node = node_factory()
+        _forward_core_logs(node)
+        for sig in (signal.SIGINT, signal.SIGTERM):  # again: libraries loaded since replace them
+            signal.signal(sig, _on_signal)
         executor = MultiThreadedExecutor(num_threads=threads)
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ConfigError as e:
@@ -164,10 +198,54 @@ def run_node(node_factory: Callable[[], Node], args: Optional[List[str]] = None,
         (node.get_logger() if node else rclpy.logging.get_logger('cvdsfm_ros')).fatal(str(e))
         status = 2
     finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)  # stopping already: do not cut the clean-up short
+        if node is not None and stop.is_set():
+            node.get_logger().info('stopping on signal')
+        if executor is not None:
+            # Callbacks still running on the executor's threads finish before the node goes.
+            executor.shutdown(timeout_sec=5.0)
+            pool = getattr(executor, '_executor', None)  # MultiThreadedExecutor's thread pool
+            if pool is not None:
+                pool.shutdown(wait=True)
         if node is not None:
             close = getattr(node, 'close', None)
             if close is not None:
-                close()
+                try:
+                    close()
+                except Exception as e:  # noqa: BLE001 - still destroy the node and shut down
+                    node.get_logger().error(f'clean-up failed: {e}')
+                    status = status or 1
             node.destroy_node()
         rclpy.try_shutdown()
     return status
+
+
+class _NodeLogHandler(logging.Handler):
+    """Forward the core's Python log records to the node's rclpy logger."""
+
+    def __init__(self, node: Node) -> None:
+        super().__init__(logging.INFO)
+        self.node = node
+        self.setFormatter(logging.Formatter('%(name)s: %(message)s'))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = self.format(record)
+            log = self.node.get_logger()
+            if record.levelno >= logging.ERROR:
+                log.error(text)
+            elif record.levelno >= logging.WARNING:
+                log.warn(text)
+            else:
+                log.info(text)
+        except Exception:  # noqa: BLE001 - logging must never raise into the core
+            self.handleError(record)
+
+
+def _forward_core_logs(node: Node) -> None:
+    """Send the package's Python logging (the core's) to the node's log, INFO and above."""
+    logger = logging.getLogger('cvdsfm_ros')
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    logger.handlers = [_NodeLogHandler(node)]

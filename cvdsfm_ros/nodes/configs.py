@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Dict, List, Tuple
+from typing import Any, Dict, List, Tuple
 
 from cvdsfm_ros.core.config import cfg_field
 
@@ -42,10 +42,31 @@ class VehiclesConfig:
                           read_only=True)
     fix_topic: str = _f('fix', 'NavSatFix topic under each namespace')
     camera_info_topic: str = _f('camera_info', 'CameraInfo topic under each namespace')
+    fix_max_distance_m: float = _f(50000.0, 'fixes farther than this from the datum are '
+                                   'rejected as bad input', min=1.0, max=2.0e7)
+    fix_default_sigma_m: float = _f(5.0, 'horizontal sigma of a fix whose covariance is '
+                                    'unknown (COVARIANCE_TYPE_UNKNOWN)', min=0.01, max=1000.0)
+    max_image_pixels: int = _f(50_000_000, 'images with more pixels are rejected as bad input',
+                               min=1, max=1_000_000_000)
+    base_frames: Tuple[str, ...] = _f((), 'body frame per vehicle (empty: <vehicle>/base_link)',
+                                      read_only=True)
+    camera_mount_xyz_m: Tuple[float, ...] = _f(
+        (), 'camera position on the body, x y z per vehicle in base_frame (empty: 0 0 0)',
+        read_only=True)
+    camera_mount_rpy_deg: Tuple[float, ...] = _f(
+        (), 'camera roll pitch yaw on the body per vehicle, REP-103 fixed axes (empty: 0 0 0, '
+        'the camera looks along the body x axis; pitch 90 looks straight down)', read_only=True)
 
     def __post_init__(self) -> None:
         if len(self.names) != len(self.kinds):
             raise ValueError('vehicles.names and vehicles.kinds must have the same length')
+        if self.base_frames and len(self.base_frames) != len(self.names):
+            raise ValueError('vehicles.base_frames: one frame per vehicle, or none')
+        for name in ('camera_mount_xyz_m', 'camera_mount_rpy_deg'):
+            n = len(getattr(self, name))
+            if n not in (0, 3 * len(self.names)):
+                raise ValueError(f'vehicles.{name}: 3 values per vehicle ({3 * len(self.names)}'
+                                 f'), or none; got {n}')
         bad = [k for k in self.kinds if k not in ('ground', 'aerial')]
         if bad:
             raise ValueError(f'vehicles.kinds: {bad} not in (ground, aerial)')
@@ -53,6 +74,25 @@ class VehiclesConfig:
     def kind_of(self) -> Dict[str, str]:
         """Map vehicle name -> camera kind."""
         return dict(zip(self.names, self.kinds))
+
+    def base_frame(self, vehicle: str) -> str:
+        """Return the body frame id of a vehicle."""
+        if self.base_frames:
+            return self.base_frames[self.names.index(vehicle)]
+        return f'{vehicle.strip("/")}/base_link'
+
+    def camera_frame(self, vehicle: str) -> str:
+        """Return the optical frame id of a vehicle's camera."""
+        return f'{vehicle.strip("/")}/camera_optical'
+
+    def mount(self, vehicle: str) -> Any:
+        """Return ``T_base_optical`` (4x4) of a vehicle's camera."""
+        import math
+        from cvdsfm_ros.core.frames import mount_transform
+        i = self.names.index(vehicle)
+        xyz = self.camera_mount_xyz_m[3 * i:3 * i + 3] or (0.0, 0.0, 0.0)
+        rpy = self.camera_mount_rpy_deg[3 * i:3 * i + 3] or (0.0, 0.0, 0.0)
+        return mount_transform(xyz, [math.radians(v) for v in rpy])
 
 
 @dataclass(frozen=True)
@@ -89,8 +129,10 @@ class CrossViewNodeConfig:
                            min=0.0, max=10.0)
     fix_max_age_s: float = _f(1.0, 'a fix this close in time to an image is its GPS',
                               min=0.0, max=60.0)
-    map_pose_topic: str = _f('localization/pose', 'mapper pose per vehicle: the coarse position '
-                             'when an image has no fix (empty: not used)', read_only=True)
+    map_pose_topic: str = _f('localization/camera_poses', 'the mapper\'s CameraPose topic: '
+                             'a vehicle\'s newest camera pose is its coarse position when a '
+                             'fix is missing (empty: not used)',
+                             read_only=True)
     map_pose_max_age_s: float = _f(10.0, 'a mapper pose at most this old stands in for a fix',
                                    min=0.0, max=3600.0)
     map_pose_speed_mps: float = _f(10.0, 'position uncertainty growth per second since the '
@@ -129,6 +171,8 @@ class FeatureMatcherNodeConfig:
     drop_policy: str = _f('drop_oldest', 'what to drop when the queue is full',
                           choices=('drop_oldest', 'drop_newest'))
     status_period_s: float = _f(1.0, 'status publishing period', min=0.05, max=60.0)
+    max_kept_images: int = _f(500, 'earlier images kept for pair selection (the oldest are '
+                              'forgotten)', min=1, max=1000000)
 
 
 @dataclass(frozen=True)
@@ -146,12 +190,24 @@ class MapperNodeConfig:
     status_topic: str = _f('mapper/status', 'output MapperStatus topic')
     points_period_s: float = _f(2.0, 'minimum period between point cloud updates',
                                 min=0.1, max=3600.0)
-    odom_frame: str = _f('', 'publish map->odom instead of map->camera when set')
+    odom_topic: str = _f('', 'nav_msgs/Odometry under each namespace (e.g. odom): when set, TF '
+                         'gets map -> <odometry frame> (REP-105) instead of map -> base_frame',
+                         read_only=True)
+    odom_max_gap_s: float = _f(0.1, 'largest time between an image and the odometry used for '
+                               'its map -> odom', min=0.0, max=10.0)
     earth_frame: str = _f('earth', 'frame id of the ECEF frame for the static datum TF')
-    save_dir: str = _f('', 'folder to save the map to (empty: never save)')
-    save_period_s: float = _f(0.0, 'periodic map saving (0: only on request / shutdown)',
-                              min=0.0, max=86400.0)
-    load_dir: str = _f('', 'map folder to load at start and continue from', read_only=True)
+    save_dir: str = _f('', 'folder the map is saved to, replaced whole by each save (empty: '
+                       'never save); a map found there at start that is not load_dir is moved '
+                       'to <save_dir>.<UTC time>, a non-empty folder without a map is refused',
+                       read_only=True)
+    save_period_s: float = _f(5.0, 'save the map at most this often, when it changed since the '
+                              'last save (so within this period of each global update; also at '
+                              'shutdown; 0: only at shutdown)', min=0.0, max=86400.0)
+    load_dir: str = _f('', 'map folder to load at start and continue from (the node exits '
+                       'with status 2 when it cannot be read)', read_only=True)
+    republish_wait_s: float = _f(5.0, 'after loading a map, its poses are published again once '
+                                 'CameraPose has a subscriber, or after this wait',
+                                 min=0.0, max=600.0)
     use_gps: bool = _f(True, 'use NavSatFix as a weak prior where no cross-view prior arrives')
     prior_wait_s: float = _f(3.0, 'how long to wait for a cross-view prior before using GPS',
                              min=0.0, max=600.0)

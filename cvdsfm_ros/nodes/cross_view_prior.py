@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 from rclpy.node import Node
@@ -19,12 +19,15 @@ from rclpy.node import Node
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
 from cvdsfm_ros.core.types import Intrinsics
-from cvdsfm_ros.nodes.common import (POSE_QOS, RELIABLE_QOS, SENSOR_QOS, declare_config,
+from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config,
                                      image_id, run_node, stamp_to_ns, vehicle_topic)
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import (camera_info_to_intrinsics, covariance3_to_list,
                                           tile_from_msg)
 from cvdsfm_ros.nodes.fixes import FixBuffer, MapPoseBuffer
+from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
+from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
+                                     image_input_problem)
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 
@@ -47,7 +50,11 @@ class CrossViewPriorNode(Node):
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
         self.intrinsics: Dict[str, Optional[Intrinsics]] = {}
-        self.fixes = FixBuffer(self.frame, self.vehicles.names)
+        self.rejects = RejectCounter(self.get_logger().warn)
+        self.errors = ErrorLog(self.get_logger())
+        self.stamp_gate = StampGate()
+        self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
+        self.priors_valid = self.priors_invalid = 0
         self.map_poses = MapPoseBuffer(self.vehicles.names, self.cfg.map_pose_speed_mps,
                                        math.radians(self.cfg.map_pose_yaw_rate_deg_s))
         self.raster = None
@@ -57,6 +64,7 @@ class CrossViewPriorNode(Node):
         self.worker = BoundedWorker(self._process, self.cfg.queue_size, 'drop_oldest',
                                     on_error=self._on_error)
         self._subscribe()
+        self.diagnostics = Diagnostics(self, 1.0, self._health)
         self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, tiles from '
                                f'{self.cfg.raster_path or self.cfg.tile_service}')
 
@@ -82,13 +90,12 @@ class CrossViewPriorNode(Node):
                                     'publishing nothing')
 
     def _subscribe(self) -> None:
-        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from cvdsfm_ros.msg import CameraPose
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image, NavSatFix
+        if self.cfg.map_pose_topic:
+            self.create_subscription(CameraPose, self.cfg.map_pose_topic,
+                                     lambda m: self.map_poses.add(m.vehicle, m), RELIABLE_QOS)
         for vehicle in self.vehicles.names:
-            if self.cfg.map_pose_topic:
-                self.create_subscription(
-                    PoseWithCovarianceStamped, vehicle_topic(vehicle, self.cfg.map_pose_topic),
-                    lambda m, v=vehicle: self.map_poses.add(v, m), POSE_QOS)
             topic = vehicle_topic(vehicle, self.vehicles.image_topic)
             if self.vehicles.compressed:
                 self.create_subscription(CompressedImage, topic + '/compressed',
@@ -98,21 +105,49 @@ class CrossViewPriorNode(Node):
                                          SENSOR_QOS)
             self.create_subscription(
                 CameraInfo, vehicle_topic(vehicle, self.vehicles.camera_info_topic),
-                lambda m, v=vehicle: self.intrinsics.__setitem__(v, camera_info_to_intrinsics(m)),
-                SENSOR_QOS)
+                lambda m, v=vehicle: self._on_info(v, m), SENSOR_QOS)
             self.create_subscription(
                 NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
                 lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
 
+    def _on_info(self, vehicle: str, msg: Any) -> None:
+        problem = camera_info_problem(msg)
+        if problem is not None:
+            self.rejects.refuse('camera_info', f'camera info of {vehicle} (previous calibration '
+                                'kept)', problem)
+            return
+        self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
+
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if not self.estimators:
             return
-        self.worker.put((vehicle, msg))
+        problem = image_input_problem(msg, self.vehicles.max_image_pixels, self.stamp_gate,
+                                      vehicle)
+        if problem is not None:
+            iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
+            self.rejects.refuse('image', f'image {iid}', problem)
+            return
+        self.worker.put((vehicle, msg), vehicle)
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg = item
-        self.get_logger().warn(
-            f'dropped image {image_id(vehicle, stamp_to_ns(msg.header.stamp))}: {error}')
+        iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
+        from cvdsfm_ros.core.features.types import ImageFormatError
+        if isinstance(error, ImageFormatError):
+            self.rejects.refuse('image', f'image {iid}', ('undecodable', str(error)))
+        else:
+            self.errors.record(error, f'estimating the prior of {iid}')
+
+    def _health(self) -> List[Report]:
+        values = worker_values(self.worker)
+        values.update(priors_valid=self.priors_valid, priors_invalid=self.priors_invalid,
+                      late_images=self.stamp_gate.late,
+                      rejected_by_reason=self.rejects.snapshot(),
+                      last_error=self.errors.last or 'none')
+        rising = {'dropped': self.worker.dropped, 'rejected': self.rejects.total,
+                  'errors': self.errors.total}
+        fatal = '' if self.estimators else 'cross-view estimation unavailable'
+        return [('cross-view prior', values, rising, fatal)]
 
     def _tile(self, centre_xy: Optional[np.ndarray], sigma_m: Optional[float]) -> Any:
         """Return the crop to search: from the local raster or from the tile_server."""
@@ -147,7 +182,7 @@ class CrossViewPriorNode(Node):
         kind = self.kinds.get(vehicle, 'ground')
         if hasattr(msg, 'encoding'):
             image = decode_ros_image(msg.encoding, msg.height, msg.width, msg.step,
-                                     bytes(msg.data))
+                                     bytes(msg.data), bool(msg.is_bigendian))
         else:
             image = decode_compressed(bytes(msg.data), msg.format)
         gps_xy, sigma, altitude, heading, heading_sigma = None, None, None, None, None
@@ -158,7 +193,8 @@ class CrossViewPriorNode(Node):
             vehicle, stamp_ns, self.cfg.map_pose_max_age_s)
         if coarse is not None:
             gps_xy, sigma = coarse.enu_m[:2], coarse.sigma_h_m
-            altitude = self._height_above_terrain(vehicle, kind, coarse.enu_m, fix is not None)
+            altitude = self._height_above_terrain(vehicle, kind, coarse.enu_m, fix is not None,
+                                                  coarse.sigma_h_m)
         if fix is None and coarse is not None and np.isfinite(coarse.sigma_yaw_rad) and \
                 coarse.sigma_yaw_rad < math.pi / 2:
             heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
@@ -182,16 +218,20 @@ class CrossViewPriorNode(Node):
             out.confidence = float(est.confidence)
             out.num_inliers = int(est.num_inliers)
         self.prior_pub.publish(out)
+        if est.valid:
+            self.priors_valid += 1
+        else:
+            self.priors_invalid += 1
 
     def _height_above_terrain(self, vehicle: str, kind: str, enu_m: np.ndarray,
-                              is_fix: bool) -> Optional[float]:
+                              is_fix: bool, sigma_m: float) -> Optional[float]:
         """Return a drone's height above the terrain under it; ground fixes add samples."""
         xy = np.asarray(enu_m[:2], float)
         if kind != 'aerial':
             if is_fix:  # one sample per vehicle and 10 m cell: bounded by the area driven
                 key = (vehicle, int(xy[0] // 10.0), int(xy[1] // 10.0))
                 self.terrain.add_sample(key, xy, float(enu_m[2]) - self.cfg.ground_camera_height_m,
-                                        3.0)
+                                        2.0 * float(sigma_m))
             return None
         return self.terrain.height_above(enu_m)
 

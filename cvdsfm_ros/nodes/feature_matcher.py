@@ -8,9 +8,10 @@ with their inlier count, because the mapper's prior weights depend on it.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
-from typing import Any, Dict, List, Optional
+from typing import Any, Deque, Dict, List, Optional
 
 import numpy as np
 from rclpy.node import Node
@@ -21,6 +22,9 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, i
 from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
 from cvdsfm_ros.nodes.fixes import FixBuffer
+from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
+from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
+                                     image_input_problem)
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
@@ -35,6 +39,33 @@ class _Seen:
     features: Any
     K: Optional[np.ndarray]  # noqa: N815
     position_m: Optional[np.ndarray]
+
+
+class _SeenImages:
+    """The earlier images candidate for pairs: at most ``capacity``, the oldest forgotten first.
+
+    Forgetting the oldest keeps memory flat on endless streams; an image can then no longer
+    pair with ones older than the last ``capacity`` images (with several vehicles, a place
+    revisited after that long is matched through the mapper's own tracks only).
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.items: Deque[_Seen] = collections.deque(maxlen=int(capacity))
+        self.forgotten = 0
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def snapshot(self) -> List[_Seen]:
+        """Return the kept images, oldest first."""
+        return list(self.items)
+
+    def add(self, seen: _Seen) -> bool:
+        """Keep ``seen``, forgetting the oldest when full; True on the first image forgotten."""
+        full = len(self.items) == self.items.maxlen
+        self.items.append(seen)
+        self.forgotten += int(full)
+        return full and self.forgotten == 1
 
 
 class FeatureMatcher(Node):
@@ -56,10 +87,12 @@ class FeatureMatcher(Node):
         self.pipeline = None
         self.feature_cfg = None
         self.lock = threading.Lock()
-        self.seen: List[_Seen] = []
+        self.seen = _SeenImages(self.cfg.max_kept_images)
         self.intrinsics: Dict[str, Any] = {}
-        self.fixes = FixBuffer(self.frame, self.vehicles.names)
-        self.rejected = 0
+        self.rejects = RejectCounter(self.get_logger().warn)
+        self.errors = ErrorLog(self.get_logger())
+        self.stamp_gate = StampGate()
+        self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
         try:
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
             from cvdsfm_ros.core.features.config import PairConfig
@@ -73,6 +106,7 @@ class FeatureMatcher(Node):
                                     on_error=self._on_error)
         self._subscribe()
         self.create_timer(self.cfg.status_period_s, self._publish_status)
+        self.diagnostics = Diagnostics(self, self.cfg.status_period_s, self._health)
         self.get_logger().info(f'ready: preset {self.cfg.preset}, vehicles '
                                f'{", ".join(self.vehicles.names)}')
 
@@ -94,25 +128,39 @@ class FeatureMatcher(Node):
                 lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
+        problem = camera_info_problem(msg)
+        if problem is not None:
+            self.rejects.refuse('camera_info', f'camera info of {vehicle} (previous calibration '
+                                'kept)', problem)
+            return
         self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
 
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if self.pipeline is None:
             return
+        problem = image_input_problem(msg, self.vehicles.max_image_pixels, self.stamp_gate,
+                                      vehicle)
+        if problem is not None:
+            iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
+            self.rejects.refuse('image', f'image {iid}', problem)
+            return
         fix = self.fixes.latest(vehicle)
-        self.worker.put((vehicle, msg, None if fix is None else fix.enu_m))
+        self.worker.put((vehicle, msg, None if fix is None else fix.enu_m), vehicle)
 
     def _on_error(self, item: Any, error: BaseException) -> None:
-        self.rejected += 1
         vehicle, msg, _ = item
-        self.get_logger().warn(f'dropped image {image_id(vehicle, stamp_to_ns(msg.header.stamp))}'
-                               f': {error}')
+        iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
+        from cvdsfm_ros.core.features.types import ImageFormatError
+        if isinstance(error, ImageFormatError):
+            self.rejects.refuse('image', f'image {iid}', ('undecodable', str(error)))
+        else:
+            self.errors.record(error, f'processing image {iid}')
 
     def _decode(self, msg: Any) -> np.ndarray:
         from cvdsfm_ros.core.features.imageio import decode_compressed, decode_ros_image
         if hasattr(msg, 'encoding'):
             return decode_ros_image(msg.encoding, msg.height, msg.width, msg.step,
-                                    bytes(msg.data))
+                                    bytes(msg.data), bool(msg.is_bigendian))
         return decode_compressed(bytes(msg.data), msg.format)
 
     def _process(self, item: Any) -> None:
@@ -127,7 +175,7 @@ class FeatureMatcher(Node):
         K = intr.K if intr is not None else None  # noqa: N806
         self.features_pub.publish(self._features_msg(msg.header, iid, vehicle, feats))
         with self.lock:
-            earlier = list(self.seen)
+            earlier = self.seen.snapshot()
         cands = [PairCandidate(s.image_id, s.position_m, None) for s in earlier]
         chosen = select_pairs(PairCandidate(iid, position, None), cands,
                               k_max=self.pair_cfg.k_max,
@@ -142,7 +190,10 @@ class FeatureMatcher(Node):
             v = verify_matches(other.features.keypoints, feats.keypoints, m, K_a=other.K, K_b=K)
             self.matches_pub.publish(self._matches_msg(msg.header, other_id, iid, m, v))
         with self.lock:
-            self.seen.append(_Seen(iid, vehicle, feats, K, position))
+            first_forgotten = self.seen.add(_Seen(iid, vehicle, feats, K, position))
+        if first_forgotten:
+            self.get_logger().info(f'keeping the newest {self.cfg.max_kept_images} images for '
+                                   'pair selection: older ones are forgotten from now on')
 
     def _features_msg(self, header: Any, iid: str, vehicle: str, feats: Any) -> Any:
         from cvdsfm_ros.msg import ImageFeatures
@@ -184,11 +235,24 @@ class FeatureMatcher(Node):
         s.preset = self.cfg.preset if self.pipeline is not None else 'not_built'
         w = self.worker
         s.frames_received, s.frames_processed = w.received, w.processed
-        s.frames_dropped, s.frames_rejected = w.dropped, self.rejected
+        counts = self.rejects.snapshot()
+        images = sum(n for k, n in counts.items() if k.startswith('image:'))
+        s.frames_dropped, s.frames_rejected = w.dropped, images
+        s.inputs_rejected = sum(counts.values()) - images
         s.queue_depth, s.queue_capacity = w.depth(), w.capacity
         s.drop_policy = w.drop_policy
         s.median_frame_s = float(w.median_duration_s())
         self.status_pub.publish(s)
+
+    def _health(self) -> List[Report]:
+        values = worker_values(self.worker)
+        values.update(preset=self.cfg.preset, late_images=self.stamp_gate.late,
+                      rejected_by_reason=self.rejects.snapshot(),
+                      last_error=self.errors.last or 'none')
+        rising = {'dropped': self.worker.dropped, 'rejected': self.rejects.total,
+                  'errors': self.errors.total}
+        fatal = '' if self.pipeline is not None else 'feature front end unavailable'
+        return [('front end', values, rising, fatal)]
 
     def close(self) -> None:
         """Stop the worker thread."""

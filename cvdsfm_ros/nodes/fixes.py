@@ -12,38 +12,59 @@ import numpy as np
 
 from cvdsfm_ros.core.geodesy import LocalFrame
 from cvdsfm_ros.nodes.common import stamp_to_ns
+from cvdsfm_ros.nodes.inputs import RejectCounter, fix_problem, fix_sigma_m
 
 
 @dataclass(frozen=True)
 class Fix:
-    """One GNSS fix: its stamp, ENU position and horizontal standard deviation (or None)."""
+    """One GNSS fix: its stamp, ENU position and horizontal standard deviation."""
 
     stamp_ns: int
     enu_m: np.ndarray
-    sigma_h_m: Optional[float]
+    sigma_h_m: float
 
 
 class FixBuffer:
-    """Recent fixes of each vehicle, converted to ENU once when they arrive (thread-safe)."""
+    """Recent fixes of each vehicle, converted to ENU once when they arrive (thread-safe).
 
-    def __init__(self, frame: LocalFrame, vehicles: Iterable[str], maxlen: int = 200) -> None:
+    A fix that is no position (see :func:`cvdsfm_ros.nodes.inputs.fix_problem`) is refused and
+    counted in ``rejects``; one with an unknown covariance gets ``default_sigma_m``.
+    """
+
+    def __init__(self, frame: LocalFrame, vehicles: Iterable[str], maxlen: int = 200,
+                 max_distance_m: float = 50000.0, default_sigma_m: float = 5.0,
+                 rejects: Optional[RejectCounter] = None) -> None:
         self.frame = frame
         self.fixes: Dict[str, Deque[Fix]] = {v: collections.deque(maxlen=maxlen)
                                              for v in vehicles}
+        self.max_distance_m = float(max_distance_m)
+        self.default_sigma_m = float(default_sigma_m)
+        self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
         self.cond = threading.Condition()
 
-    def add(self, vehicle: str, msg: Any) -> None:
-        """Store a sensor_msgs/NavSatFix; a fix without finite coordinates is ignored."""
-        if vehicle not in self.fixes or \
-                not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
-            return
+    @classmethod
+    def for_vehicles(cls, frame: LocalFrame, vehicles: Any,
+                     rejects: Optional[RejectCounter] = None) -> 'FixBuffer':
+        """Build the buffer of a node from its VehiclesConfig."""
+        return cls(frame, vehicles.names, max_distance_m=vehicles.fix_max_distance_m,
+                   default_sigma_m=vehicles.fix_default_sigma_m, rejects=rejects)
+
+    def add(self, vehicle: str, msg: Any) -> bool:
+        """Store a sensor_msgs/NavSatFix; return False (and count why) when it is refused."""
+        if vehicle not in self.fixes:
+            return False
+        problem = fix_problem(msg, self.frame, self.max_distance_m)
+        if problem is not None:
+            self.rejects.refuse('fix', f'fix of {vehicle} at ({msg.latitude}, {msg.longitude}, '
+                                f'{msg.altitude})', problem)
+            return False
         e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
-        var = float(max(msg.position_covariance[0], msg.position_covariance[4]))
         fix = Fix(stamp_to_ns(msg.header.stamp), np.array([float(e), float(n), float(u)]),
-                  float(np.sqrt(var)) if var > 0 else None)
+                  fix_sigma_m(msg, self.default_sigma_m))
         with self.cond:
             self.fixes[vehicle].append(fix)
             self.cond.notify_all()
+        return True
 
     def latest(self, vehicle: str) -> Optional[Fix]:
         """Return the newest fix of a vehicle, whatever its age."""
@@ -99,7 +120,7 @@ class MapPoseBuffer:
         self.lock = threading.Lock()
 
     def add(self, vehicle: str, msg: Any) -> None:
-        """Store a geometry_msgs/PoseWithCovarianceStamped (camera pose in the map frame)."""
+        """Store a camera pose in the map frame (CameraPose or PoseWithCovarianceStamped)."""
         from cvdsfm_ros.core.rotations import matrix_from_quat
         from cvdsfm_ros.core.types import yaw_of_rotation
         p, q = msg.pose.pose.position, msg.pose.pose.orientation

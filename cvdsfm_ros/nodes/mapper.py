@@ -1,14 +1,17 @@
 """mapper: incremental mapping on iSAM2; publishes every localized camera in the geo frame.
 
 Inputs: ImageFeatures and ImageMatches from the feature_matcher, CrossViewPrior from the
-cross_view_prior node. Outputs, stamped with the image's stamp: CameraPose (all cameras, with
-how each was localized), per vehicle PoseWithCovarianceStamped / NavSatFix / Path, TF
-map -> <vehicle>_camera_optical (or map -> odom), a static earth -> map datum, a throttled
-latched PointCloud2 of the landmarks and a MapperStatus.
+cross_view_prior node, NavSatFix (and Odometry when ``odom_topic`` is set) per vehicle.
+Outputs, stamped with the image's stamp: CameraPose (camera optical frame, every refinement),
+per vehicle the body pose as PoseWithCovarianceStamped and NavSatFix (each image once, see
+:mod:`cvdsfm_ros.nodes.nav_output`) and a Path; TF map -> <vehicle>/base_link (or map -> odom,
+REP-105), static earth -> map and <vehicle>/base_link -> <vehicle>/camera_optical; a throttled
+latched PointCloud2 of the landmarks, a MapperStatus and /diagnostics.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any, Dict, List, Optional, Tuple
@@ -18,11 +21,16 @@ from rclpy.node import Node
 
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import attach_gps, gps_prior_observation
-from cvdsfm_ros.nodes.common import (LATCHED_QOS, POSE_QOS, RELIABLE_QOS, SENSOR_QOS,
+from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_QOS,
                                      declare_config, ns_to_stamp, run_node, stamp_to_ns,
                                      vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.fixes import FixBuffer
+from cvdsfm_ros.nodes.health import Diagnostics, Report
+from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
+from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, camera_info_problem,
+                                     features_problem)
+from cvdsfm_ros.nodes.nav_output import NavGate, OdomBuffer, odometry_matrix, transform_msg
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
                                         ros_covariance, static_datum_transform)
 
@@ -41,13 +49,13 @@ class MapperNode(Node):
         from cvdsfm_ros.msg import MapperStatus
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Path
-        from sensor_msgs.msg import NavSatFix, PointCloud2
+        from sensor_msgs.msg import CameraInfo, NavSatFix, PointCloud2
         self.camera_pose_pub = self.create_publisher(CameraPose, self.cfg.camera_poses_topic,
                                                      RELIABLE_QOS)
         self.pose_pubs, self.fix_pubs, self.path_pubs = {}, {}, {}
         for v in self.vehicles.names:
             self.pose_pubs[v] = self.create_publisher(
-                PoseWithCovarianceStamped, vehicle_topic(v, self.cfg.pose_topic), POSE_QOS)
+                PoseWithCovarianceStamped, vehicle_topic(v, self.cfg.pose_topic), NAV_QOS)
             self.fix_pubs[v] = self.create_publisher(
                 NavSatFix, vehicle_topic(v, self.cfg.fix_out_topic), RELIABLE_QOS)
             self.path_pubs[v] = self.create_publisher(
@@ -60,41 +68,72 @@ class MapperNode(Node):
             from tf2_msgs.msg import TFMessage
             self.tf_pub = self.create_publisher(TFMessage, '/tf', 100)
             self.tf_static_pub = self.create_publisher(TFMessage, '/tf_static', LATCHED_QOS)
+            now = self.get_clock().now().to_msg()
+            mounts = [transform_msg(self.vehicles.mount(v), now, self.vehicles.base_frame(v),
+                                    self.vehicles.camera_frame(v)) for v in self.vehicles.names]
             self.tf_static_pub.publish(TFMessage(transforms=[static_datum_transform(
-                self.frame, self.cfg.earth_frame, self.datum.map_frame,
-                self.get_clock().now().to_msg())]))
+                self.frame, self.cfg.earth_frame, self.datum.map_frame, now)] + mounts))
         except ImportError:
             self.get_logger().warn('tf2_msgs is not installed: no TF output (poses, paths and '
                                    'fixes are still published)')
         self.lock = threading.Lock()
         self.stamps: Dict[str, int] = {}
         self.vehicle_of: Dict[str, str] = {}
-        self.paths: Dict[str, List[Any]] = {v: [] for v in self.vehicles.names}
+        self.nav_gate = NavGate()
+        self.intrinsics: Dict[str, Any] = {}
+        self.odom = OdomBuffer()
+        self.nav_no_odom = 0
         self.last_points_s = 0.0
         self.dirty = False
         self.mapper = None
+        restored: Dict[str, Any] = {}
         try:
             from cvdsfm_ros.core.mapping import Mapper, MapperConfig
             self.mapper_cfg = declare_config(self, MapperConfig, 'mapping.')
-            self.mapper = (Mapper.load(self.cfg.load_dir, self.mapper_cfg) if self.cfg.load_dir
-                           else Mapper(self.mapper_cfg))
+            if not self.cfg.load_dir:
+                self.mapper = Mapper(self.mapper_cfg)
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
             self.mapper = None
             self.get_logger().error(f'mapping core unavailable ({e}): publishing nothing')
+        else:
+            if self.cfg.load_dir:  # a map that cannot be read stops the node (ConfigError)
+                restored = self._load_map(Mapper)
+            self._rotate_save_dir()
         self.create_subscription(ImageFeatures, self.cfg.features_topic, self._on_features,
                                  RELIABLE_QOS)
         self.create_subscription(ImageMatches, self.cfg.matches_topic, self._on_matches,
                                  RELIABLE_QOS)
         self.create_subscription(CrossViewPrior, self.cfg.prior_topic, self._on_prior,
                                  RELIABLE_QOS)
-        self.fixes = FixBuffer(self.frame, self.vehicles.names)
+        self.rejects = RejectCounter(self.get_logger().warn)
+        self.errors = ErrorLog(self.get_logger())
+        self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
         for v in self.vehicles.names:
             self.create_subscription(NavSatFix, vehicle_topic(v, self.vehicles.fix_topic),
                                      lambda m, v=v: self.fixes.add(v, m), SENSOR_QOS)
+            self.create_subscription(CameraInfo,
+                                     vehicle_topic(v, self.vehicles.camera_info_topic),
+                                     lambda m, v=v: self._on_info(v, m), SENSOR_QOS)
+            if self.cfg.odom_topic:
+                from nav_msgs.msg import Odometry
+                self.create_subscription(Odometry, vehicle_topic(v, self.cfg.odom_topic),
+                                         lambda m, v=v: self._on_odom(v, m), SENSOR_QOS)
         self.create_timer(0.2, self._step)
         self.create_timer(1.0, self._publish_status)
+        self.diagnostics = Diagnostics(self, 1.0, self._health)
+        self.gps_fallback.update(restored.get('gps_fallback', {}))
+        self.have_prior.update(restored.get('have_prior', ()))
+        # a map loaded from save_dir is on disk already; one loaded elsewhere is copied there
+        same = bool(self.cfg.load_dir) and bool(self.cfg.save_dir) and \
+            os.path.realpath(self.cfg.load_dir) == os.path.realpath(self.cfg.save_dir)
+        self._saved_revision = self.mapper.revision() \
+            if self.mapper is not None and (same or not self.cfg.load_dir) else None
+        self._republish_timer = None
+        if self.cfg.load_dir and self.mapper is not None:
+            self._republish_deadline = time.monotonic() + self.cfg.republish_wait_s
+            self._republish_timer = self.create_timer(0.2, self._republish_loaded)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
             self.create_timer(self.cfg.save_period_s, self.save)
         self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, datum '
@@ -105,15 +144,26 @@ class MapperNode(Node):
         if self.mapper is None:
             return
         from cvdsfm_ros.core.mapping import ImageObservation
+        vehicle = msg.vehicle
         try:
             kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2).astype(float)
-            vehicle = msg.vehicle
-            obs = ImageObservation(
-                image_id=msg.image_id, vehicle=vehicle, kind=self.kinds.get(vehicle, 'ground'),
-                stamp_ns=stamp_to_ns(msg.header.stamp), intrinsics=None,
-                width_px=int(msg.image_width), height_px=int(msg.image_height), keypoints=kp)
+            problem = features_problem(msg, kp, self.kinds)
+            if problem is None:
+                intr = self.intrinsics.get(vehicle)
+                if intr is not None and (intr.width_px, intr.height_px) != (
+                        int(msg.image_width), int(msg.image_height)):
+                    intr = None  # the calibration is of another image size
+                obs = ImageObservation(
+                    image_id=msg.image_id, vehicle=vehicle, kind=self.kinds[vehicle],
+                    stamp_ns=stamp_to_ns(msg.header.stamp), intrinsics=intr,
+                    width_px=int(msg.image_width), height_px=int(msg.image_height),
+                    keypoints=kp)
         except (ValueError, TypeError) as e:
-            self.get_logger().warn(f'dropped features of {msg.image_id}: {e}')
+            problem = ('malformed', str(e))
+        if problem is None and msg.image_id in self.stamps:
+            problem = ('repeated image', 'the image is in the map already')
+        if problem is not None:
+            self.rejects.refuse('features', f'features of {msg.image_id}', problem)
             return
         with self.lock:
             self.stamps[msg.image_id] = obs.stamp_ns
@@ -127,6 +177,14 @@ class MapperNode(Node):
                     self.gps_fallback[msg.image_id] = (time.monotonic() +
                                                        self.cfg.prior_wait_s, prior)
 
+    def _on_info(self, vehicle: str, msg: Any) -> None:
+        problem = camera_info_problem(msg)
+        if problem is not None:
+            self.rejects.refuse('camera_info', f'camera info of {vehicle} (previous calibration '
+                                'kept)', problem)
+            return
+        self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
+
     def _gps_of(self, vehicle: str, stamp_ns: int) -> Tuple[Optional[np.ndarray], Any]:
         """Return (ENU position, sigma) of the fix nearest an image in time, else (None, None)."""
         fix = self.fixes.nearest(vehicle, stamp_ns, self.cfg.fix_max_age_s)
@@ -139,12 +197,18 @@ class MapperNode(Node):
         b = np.frombuffer(msg.indices_b, np.uint32)
         inl = np.asarray(msg.inliers, bool)
         if not (len(a) == len(b) == len(inl)):
-            self.get_logger().warn(f'dropped matches {msg.image_id_a}-{msg.image_id_b}: '
-                                   'index and inlier arrays differ in length')
+            self.rejects.reject('matches: array lengths differ',
+                                f'matches {msg.image_id_a}-{msg.image_id_b}: index and inlier '
+                                'arrays differ in length')
             return
         with self.lock:
-            self.mapper.add_matches(msg.image_id_a, msg.image_id_b,
-                                    np.stack([a, b], 1).astype(np.int64), inl)
+            try:
+                self.mapper.add_matches(msg.image_id_a, msg.image_id_b,
+                                        np.stack([a, b], 1).astype(np.int64), inl)
+            except (KeyError, ValueError, IndexError) as e:
+                self.rejects.reject('matches: inconsistent', f'matches {msg.image_id_a}-'
+                                    f'{msg.image_id_b}: {e}')
+                return
             self.dirty = True
 
     def _on_prior(self, msg: Any) -> None:
@@ -152,8 +216,11 @@ class MapperNode(Node):
             return
         from cvdsfm_ros.core.mapping import PriorObservation
         cov = np.asarray(msg.covariance, float).reshape(3, 3)
-        if not np.isfinite(cov).all() or np.linalg.eigvalsh(cov).min() <= 0:
-            self.get_logger().warn(f'dropped prior of {msg.image_id}: covariance not positive')
+        if not np.isfinite([msg.x_m, msg.y_m, msg.yaw_rad, msg.confidence]).all() or \
+                not np.isfinite(cov).all() or np.linalg.eigvalsh(cov).min() <= 0:
+            self.rejects.reject('prior: not finite or covariance not positive',
+                                f'prior of {msg.image_id}: non-finite values or a covariance '
+                                'that is not positive definite')
             return
         prior = PriorObservation(image_id=msg.image_id, x_m=msg.x_m, y_m=msg.y_m,
                                  yaw_rad=msg.yaw_rad, covariance=cov,
@@ -187,12 +254,12 @@ class MapperNode(Node):
                 changed = self.mapper.step().changed
                 poses = self.mapper.poses()
             except Exception as e:  # noqa: BLE001 - the node never dies on data
-                self.get_logger().error(f'mapper step failed: {e}')
+                self.errors.record(e, 'mapper step')
                 return
         try:
             self._publish_poses(poses, changed)
         except Exception as e:  # noqa: BLE001 - the node never dies on data
-            self.get_logger().error(f'publishing poses failed: {e}')
+            self.errors.record(e, 'publishing poses')
         now = time.monotonic()
         if now - self.last_points_s >= self.cfg.points_period_s:
             self.last_points_s = now
@@ -200,73 +267,102 @@ class MapperNode(Node):
                 with self.lock:
                     pts = self.mapper.landmarks()
             except Exception as e:  # noqa: BLE001
-                self.get_logger().error(f'landmarks unavailable: {e}')
+                self.errors.record(e, 'landmarks')
                 return
             self.points_pub.publish(points_to_cloud(
                 pts, self.datum.map_frame, self.get_clock().now().to_msg()))
 
     def _publish_poses(self, poses: Dict[str, Any], changed: Any) -> None:
+        """Publish what changed: camera poses and paths always, new images on the nav topics.
+
+        See :mod:`cvdsfm_ros.nodes.nav_output` for the contract of each topic.
+        """
         from cvdsfm_ros.msg import CameraPose
-        from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
-        from nav_msgs.msg import Path
-        ids = list(changed) if changed else list(poses)
-        latest: Dict[str, str] = {}
-        tfs = []
+        ids = [i for i in (list(changed) if changed else list(poses))
+               if poses.get(i) is not None and i in self.stamps]
         for iid in ids:
-            p = poses.get(iid)
-            if p is None or iid not in self.stamps:
-                continue
+            p = poses[iid]
             vehicle = self.vehicle_of.get(iid, '')
-            stamp = ns_to_stamp(self.stamps[iid])
-            pose = matrix_to_pose(p.T_map_cam)
             msg = CameraPose()
-            msg.header.stamp, msg.header.frame_id = stamp, self.datum.map_frame
+            msg.header.stamp = ns_to_stamp(self.stamps[iid])
+            msg.header.frame_id = self.datum.map_frame
             msg.image_id, msg.vehicle = iid, vehicle
             msg.kind = 1 if self.kinds.get(vehicle) == 'aerial' else 0
             msg.mode = CameraPose.MODE_PRIOR_ONLY if p.mode == 'prior_only' else \
                 CameraPose.MODE_REGISTERED
-            msg.pose.pose = pose
+            msg.pose.pose = matrix_to_pose(p.T_map_cam)
             msg.pose.covariance = ros_covariance(p.cov6)
             msg.num_observations = int(p.num_observations)
             self.camera_pose_pub.publish(msg)
-            if vehicle in self.pose_pubs:
-                if vehicle not in latest or self.stamps[iid] > self.stamps[latest[vehicle]]:
-                    latest[vehicle] = iid
-        for vehicle, iid in latest.items():
-            p = poses[iid]
-            stamp = ns_to_stamp(self.stamps[iid])
-            out = PoseWithCovarianceStamped()
-            out.header.stamp, out.header.frame_id = stamp, self.datum.map_frame
-            out.pose.pose = matrix_to_pose(p.T_map_cam)
-            out.pose.covariance = ros_covariance(p.cov6)
-            self.pose_pubs[vehicle].publish(out)
-            self.fix_pubs[vehicle].publish(camera_fix(self.frame, p.T_map_cam,
-                                                      np.reshape(ros_covariance(p.cov6), (6, 6)),
-                                                      stamp, f'{vehicle}_camera_optical'))
-            tf = TransformStamped()
-            tf.header.stamp, tf.header.frame_id = stamp, self.datum.map_frame
-            tf.child_frame_id = self.cfg.odom_frame or f'{vehicle}_camera_optical'
-            q = out.pose.pose
-            tf.transform.translation.x = q.position.x
-            tf.transform.translation.y = q.position.y
-            tf.transform.translation.z = q.position.z
-            tf.transform.rotation = q.orientation
-            tfs.append(tf)
+        new = self.nav_gate.take([(self.stamps[i], i, self.vehicle_of.get(i, '')) for i in ids
+                                  if self.vehicle_of.get(i) in self.pose_pubs])
+        tfs = []
+        for ns, iid, vehicle in new:
+            tf = self._publish_nav(vehicle, ns, poses[iid])
+            if tf is not None:
+                tfs.append(tf)
         if tfs and self.tf_pub is not None:
             from tf2_msgs.msg import TFMessage
             self.tf_pub.publish(TFMessage(transforms=tfs))
-        for vehicle in latest:
-            mine = sorted((self.stamps[i], i) for i in poses
-                          if self.vehicle_of.get(i) == vehicle and i in self.stamps)
-            path = Path()
-            path.header.frame_id = self.datum.map_frame
-            path.header.stamp = ns_to_stamp(mine[-1][0])
-            for ns, i in mine:
-                ps = PoseStamped()
-                ps.header.stamp, ps.header.frame_id = ns_to_stamp(ns), self.datum.map_frame
-                ps.pose = matrix_to_pose(poses[i].T_map_cam)
-                path.poses.append(ps)
-            self.path_pubs[vehicle].publish(path)
+        for vehicle in sorted({self.vehicle_of.get(i) for i in ids} & set(self.path_pubs)):
+            self._publish_path(vehicle, poses)
+
+    def _body(self, vehicle: str, p: Any) -> Any:
+        """Return (T_map_base, ROS 6x6 covariance list) of a camera pose."""
+        from cvdsfm_ros.core.frames import body_pose
+        cov = np.reshape(ros_covariance(p.cov6), (6, 6))
+        known = bool(np.all(np.diag(cov) > 0))
+        T, cov_b = body_pose(p.T_map_cam, cov if known else None,  # noqa: N806
+                             self.vehicles.mount(vehicle))
+        return T, ros_covariance(cov_b)
+
+    def _publish_nav(self, vehicle: str, stamp_ns: int, p: Any) -> Optional[Any]:
+        """Publish one image's body pose and fix; return its TF (map -> base or map -> odom)."""
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        stamp = ns_to_stamp(stamp_ns)
+        T, cov = self._body(vehicle, p)  # noqa: N806
+        out = PoseWithCovarianceStamped()
+        out.header.stamp, out.header.frame_id = stamp, self.datum.map_frame
+        out.pose.pose = matrix_to_pose(T)
+        out.pose.covariance = cov
+        self.pose_pubs[vehicle].publish(out)
+        base = self.vehicles.base_frame(vehicle)
+        self.fix_pubs[vehicle].publish(camera_fix(self.frame, T, np.reshape(cov, (6, 6)),
+                                                  stamp, base))
+        if not self.cfg.odom_topic:
+            return transform_msg(T, stamp, self.datum.map_frame, base)
+        odom = self.odom.at(vehicle, stamp_ns, self.cfg.odom_max_gap_s)
+        if odom is None:  # no odometry at that instant: no map -> odom for this image
+            self.nav_no_odom += 1
+            return None
+        T_odom_base, odom_frame = odom  # noqa: N806
+        return transform_msg(T @ np.linalg.inv(T_odom_base), stamp, self.datum.map_frame,
+                             odom_frame)
+
+    def _publish_path(self, vehicle: str, poses: Dict[str, Any]) -> None:
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path
+        mine = sorted((self.stamps[i], i) for i in poses
+                      if self.vehicle_of.get(i) == vehicle and i in self.stamps)
+        if not mine:
+            return
+        path = Path()
+        path.header.frame_id = self.datum.map_frame
+        path.header.stamp = ns_to_stamp(mine[-1][0])
+        for ns, i in mine:
+            ps = PoseStamped()
+            ps.header.stamp, ps.header.frame_id = ns_to_stamp(ns), self.datum.map_frame
+            ps.pose = matrix_to_pose(self._body(vehicle, poses[i])[0])
+            path.poses.append(ps)
+        self.path_pubs[vehicle].publish(path)
+
+    def _on_odom(self, vehicle: str, msg: Any) -> None:
+        T = odometry_matrix(msg)  # noqa: N806
+        if not np.isfinite(T).all():
+            self.rejects.refuse('odom', f'odometry of {vehicle}', ('non-finite', 'NaN or inf'))
+            return
+        self.odom.add(vehicle, stamp_to_ns(msg.header.stamp), T,
+                      msg.header.frame_id or f'{vehicle}/odom')
 
     def _publish_status(self) -> None:
         from cvdsfm_ros.msg import MapperStatus
@@ -291,22 +387,133 @@ class MapperNode(Node):
             s.last_update_s = float(st.get('last_update_s', 0.0))
             s.state = str(st.get('state', 'mapping'))
             s.message = str(st.get('message', ''))
+            s.errors = int(st.get('errors', 0)) + self.errors.total
+            s.last_error = self.errors.last or str(st.get('last_error', ''))
+        s.inputs_rejected = self.rejects.total
         self.status_pub.publish(s)
 
+    def _health(self) -> List[Report]:
+        if self.mapper is None:
+            return [('mapping', {}, {}, 'mapping core unavailable')]
+        with self.lock:
+            st = dict(self.mapper.status())
+            waiting_priors = len(self.gps_fallback)
+        values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'waiting',
+                                         'landmarks', 'pieces', 'global_updates', 'state')}
+        values.update(step_s=float(st.get('last_update_s', 0.0)),
+                      gps_fallbacks_waiting=waiting_priors,
+                      rejected_by_reason=self.rejects.snapshot(),
+                      last_error=self.errors.last or st.get('last_error') or 'none')
+        rising = {'rejected': self.rejects.total,
+                  'errors': int(st.get('errors', 0)) + self.errors.total,
+                  'gtsam_failures': int(st.get('gtsam_failures', 0))}
+        return [('mapping', values, rising, '')]
+
     def save(self) -> None:
-        """Save the map to save_dir (COLMAP model + graph)."""
+        """Save the map to save_dir atomically if it changed since the last save.
+
+        With it goes what the node needs to continue: which images have a cross-view prior and
+        the GPS priors still waiting for one (image stamps and vehicles are in the map).
+        """
         if self.mapper is None or not self.cfg.save_dir:
             return
+        t0 = time.monotonic()
         with self.lock:
+            revision = self.mapper.revision()
+            if revision == self._saved_revision:
+                return
             try:
-                self.mapper.save(self.cfg.save_dir)
-                self.get_logger().info(f'map saved to {self.cfg.save_dir}')
-            except Exception as e:  # noqa: BLE001
-                self.get_logger().error(f'saving the map failed: {e}')
+                self.mapper.save(self.cfg.save_dir, self._node_state())
+            except Exception as e:  # noqa: BLE001 - keep mapping; the last save stays whole
+                self.get_logger().error(f'saving the map to {self.cfg.save_dir} failed (the '
+                                        f'previous save is kept): {e}')
+                return
+            self._saved_revision = revision
+            st = self.mapper.status()
+        self.get_logger().info(f'map saved to {self.cfg.save_dir} ({st["received"]} images, '
+                               f'{st["registered"]} registered, '
+                               f'{time.monotonic() - t0:.2f} s)')
 
     def close(self) -> None:
-        """Save on shutdown when a save_dir is configured."""
+        """Save on shutdown when a save_dir is configured (if the map changed)."""
         self.save()
+
+    def _node_state(self) -> Dict[str, Any]:
+        """Return the node's own state saved with the map (JSON-able)."""
+        from cvdsfm_ros.core.mapping.persistence import prior_to_json
+        now = time.monotonic()
+        return {'have_prior': sorted(self.have_prior),
+                'gps_fallback': [[iid, max(0.0, deadline - now), prior_to_json(p)]
+                                 for iid, (deadline, p) in self.gps_fallback.items()]}
+
+    def _load_map(self, mapper_cls: Any) -> Dict[str, Any]:
+        """Load load_dir into self.mapper; return the node state saved with it.
+
+        Raises ConfigError (the node exits with status 2) naming the file that is missing or
+        corrupt.
+        """
+        from cvdsfm_ros.core.config import ConfigError
+        from cvdsfm_ros.core.mapping import persistence
+        d = self.cfg.load_dir
+        try:
+            self.mapper = mapper_cls.load(d, self.mapper_cfg)
+            extra = persistence.load_extra(d)
+        except persistence.MapFormatError as e:
+            raise ConfigError(f'cannot load the map: {e}') from None
+        except Exception as e:  # noqa: BLE001 - any failure to read it is fatal
+            raise ConfigError(f'cannot load the map in {d}: {type(e).__name__}: {e}') from None
+        now = time.monotonic()
+        try:
+            fallback = {str(iid): (now + float(wait), persistence.prior_from_json(iid, p))
+                        for iid, wait, p in extra.get('gps_fallback', [])}
+            have = {str(i) for i in extra.get('have_prior', [])}
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f'cannot load the map: {os.path.join(d, persistence.EXTRA)}: bad '
+                              f'content ({type(e).__name__}: {e})') from None
+        for iid, o in self.mapper.observations().items():
+            self.stamps[iid] = int(o.stamp_ns)
+            self.vehicle_of[iid] = o.vehicle
+        # Those images were measurements already: the nav topics go on after the newest of them
+        # (their poses are published again on CameraPose and the paths, see _republish_loaded).
+        self.nav_gate.mark_published([(self.stamps[i], i, self.vehicle_of[i])
+                                      for i in self.stamps])
+        st = self.mapper.status()
+        self.get_logger().info(f'loaded the map in {d}: {st["received"]} images, '
+                               f'{st["registered"]} registered, {len(fallback)} GPS priors '
+                               'waiting')
+        return {'gps_fallback': fallback, 'have_prior': have}
+
+    def _rotate_save_dir(self) -> None:
+        """Move a map already in save_dir to <save_dir>.<UTC time>, unless it was loaded."""
+        from cvdsfm_ros.core.config import ConfigError
+        from cvdsfm_ros.core.mapping import persistence
+        save, load = self.cfg.save_dir, self.cfg.load_dir
+        if not save or (load and os.path.realpath(save) == os.path.realpath(load)):
+            return
+        try:
+            moved = persistence.rotate(save)
+        except (persistence.MapFormatError, OSError) as e:
+            raise ConfigError(f'save_dir: {e}') from None
+        if moved is not None:
+            self.get_logger().warn(f'save_dir {save} held a map: moved it to {moved}')
+
+    def _republish_loaded(self) -> None:
+        """Publish every pose of the loaded map once CameraPose has a subscriber (or in time)."""
+        if self._republish_timer is None:
+            return
+        if self.camera_pose_pub.get_subscription_count() == 0 and \
+                time.monotonic() < self._republish_deadline:
+            return
+        self.destroy_timer(self._republish_timer)
+        self._republish_timer = None
+        try:
+            with self.lock:
+                poses = self.mapper.poses()
+            self._publish_poses(poses, None)
+        except Exception as e:  # noqa: BLE001 - the node never dies on data
+            self.get_logger().error(f'publishing the loaded poses failed: {e}')
+            return
+        self.get_logger().info(f'published the {len(poses)} poses of the loaded map again')
 
 
 def main(args: Optional[list] = None) -> int:

@@ -45,8 +45,10 @@ def camera_fix(frame: LocalFrame, T_map_cam: np.ndarray, cov6: np.ndarray,  # no
     fix.status.service = NavSatStatus.SERVICE_GPS
     fix.latitude, fix.longitude, fix.altitude = float(lat), float(lon), float(alt)
     cov = np.asarray(cov6, float).reshape(6, 6)[:3, :3]
-    fix.position_covariance = [float(v) for v in cov.reshape(9)]
-    fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_KNOWN
+    known = bool(np.isfinite(cov).all() and np.all(np.diag(cov) > 0.0))
+    fix.position_covariance = [float(v) for v in cov.reshape(9)] if known else [0.0] * 9
+    fix.position_covariance_type = (NavSatFix.COVARIANCE_TYPE_KNOWN if known else
+                                    NavSatFix.COVARIANCE_TYPE_UNKNOWN)
     return fix
 
 

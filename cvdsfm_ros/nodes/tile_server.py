@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, List, Optional
 
 from rclpy.node import Node
 
@@ -10,6 +10,7 @@ from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.nodes.common import LATCHED_QOS, declare_config, run_node
 from cvdsfm_ros.nodes.configs import DatumConfig, TileServerConfig
 from cvdsfm_ros.nodes.conversions import tile_image_to_msg
+from cvdsfm_ros.nodes.health import Diagnostics, Report
 
 
 class TileServer(Node):
@@ -25,7 +26,10 @@ class TileServer(Node):
                                       self.datum_cfg.alt_m))
         self.tile_pub = self.create_publisher(SatelliteTile, self.cfg.tile_topic, LATCHED_QOS)
         self.srv = self.create_service(GetTile, self.cfg.service_name, self._on_request)
+        self.served = self.off_raster = self.failed = 0
+        self.last_error = ''
         self.raster = self._open_raster()
+        self.diagnostics = Diagnostics(self, 1.0, self._health)
         if self.raster is not None:
             from cvdsfm_ros.core.tiles import TileError
             try:
@@ -84,16 +88,26 @@ class TileServer(Node):
                               request.height_px, request.meters_per_pixel)
             response.tile = self._to_msg(tile)
             response.success = True
+            self.served += 1
         except Exception as e:  # noqa: BLE001 - answer the client, keep serving
             response.success = False
             response.message = str(e)
             from cvdsfm_ros.core.tiles import OffRasterError
             if isinstance(e, OffRasterError):  # a normal answer: the client says "no estimate"
+                self.off_raster += 1
                 self.get_logger().debug(f'tile request: {e}')
                 return response
+            self.failed += 1
+            self.last_error = str(e)
             self.get_logger().warn(f'tile request ({request.center_x_m:.1f}, '
                                    f'{request.center_y_m:.1f}) failed: {e}')
         return response
+
+    def _health(self) -> List[Report]:
+        values = {'raster': self.cfg.raster_path or 'none', 'tiles_served': self.served,
+                  'off_raster_requests': self.off_raster, 'last_error': self.last_error or 'none'}
+        fatal = '' if self.raster is not None else 'no raster loaded'
+        return [('tiles', values, {'failed_requests': self.failed}, fatal)]
 
 
 def main(args: Optional[list] = None) -> int:

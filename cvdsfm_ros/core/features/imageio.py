@@ -91,16 +91,32 @@ def to_rgb8(image: np.ndarray, encoding: Optional[str] = None) -> np.ndarray:
     raise ImageFormatError(f'unsupported image shape {image.shape}; expected HxW or HxWx{{1,3,4}}')
 
 
+def _layout(encoding: str) -> Optional[Tuple[int, str]]:
+    """Return (channels, numpy dtype) of a ROS encoding, None when it is not supported."""
+    enc = encoding.lower() if encoding.lower().startswith('bayer_') else encoding
+    if enc.startswith('bayer_'):
+        if enc.replace('bayer_', '').rstrip('0123456789') not in BAYER_CODES:
+            return None
+        return 1, 'u2' if enc.endswith('16') else 'u1'
+    if enc in _PLAIN:
+        return _PLAIN[enc][:2]
+    return None
+
+
+def bytes_per_pixel(encoding: str) -> Optional[int]:
+    """Return the bytes per pixel of a supported ROS encoding, None for an unsupported one."""
+    layout = _layout(encoding)
+    return None if layout is None else layout[0] * np.dtype(layout[1]).itemsize
+
+
 def decode_ros_image(encoding: str, height: int, width: int, step: int, data: bytes,
                      is_bigendian: bool = False) -> np.ndarray:
     """Decode the fields of a sensor_msgs/Image into RGB uint8 ``(height, width, 3)``."""
-    enc = encoding.lower() if encoding.lower().startswith('bayer_') else encoding
-    if enc.startswith('bayer_'):
-        channels, dtype = 1, 'u2' if enc.endswith('16') else 'u1'
-    elif enc in _PLAIN:
-        channels, dtype, _ = _PLAIN[enc]
-    else:
+    layout = _layout(encoding)
+    if layout is None:
         raise ImageFormatError(f'unsupported image encoding {encoding!r}; known: {ENCODINGS}')
+    channels, dtype = layout
+    enc = encoding.lower() if encoding.lower().startswith('bayer_') else encoding
     itemsize = np.dtype(dtype).itemsize
     row_bytes = width * channels * itemsize
     if height <= 0 or width <= 0 or step < row_bytes:

@@ -163,6 +163,9 @@ class Mapper:
         self._rebuilds_seen = 0
         self._rebuilds_synced = 0
         self._steps = 0
+        # Unexpected exceptions of step(), per kind (type and where): never on clean data.
+        self.errors: Dict[str, int] = {}
+        self.last_error = ''
         self._merge_after_flush: List[int] = []  # images registered since the last flush
         self._reproj_cache: Optional[Tuple[tuple, float]] = None
 
@@ -450,12 +453,31 @@ class Mapper:
         self._steps += 1
         try:
             self._step(res)
-        except Exception:  # noqa: BLE001 - the mapper must survive any data
-            LOG.exception('mapper step failed; state kept')
+        except Exception as e:  # noqa: BLE001 - the mapper must survive any data
+            self._record_error(e)
         res.duration_s = time.perf_counter() - t0
         self.last_update_s = res.duration_s
         res.changed = self._changed_poses()
         return res
+
+    def _record_error(self, error: BaseException) -> None:
+        """Count an unexpected step error; log its traceback the first time of its kind."""
+        import traceback
+        frames = traceback.extract_tb(error.__traceback__)
+        where = f'{frames[-1].name}:{frames[-1].lineno}' if frames else '?'
+        kind = f'{type(error).__name__} at {where}'
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+        self.last_error = f'{kind}: {error}'
+        if self.errors[kind] == 1:
+            LOG.error('mapper step failed (state kept; first of its kind, counted in the '
+                      'status)', exc_info=error)
+        elif self.errors[kind] % 100 == 0:
+            LOG.error('mapper step failed again (%d times): %s', self.errors[kind], error)
+
+    @property
+    def num_errors(self) -> int:
+        """Return how many step() calls ended in an unexpected exception."""
+        return int(sum(self.errors.values()))
 
     def _step(self, res: StepResult) -> None:
         c = self.cfg
@@ -1393,17 +1415,39 @@ class Mapper:
                 'last_update_s': self.last_update_s, 'state': state,
                 'gtsam_failures': self.graph.num_failures, 'pieces': self.num_pieces,
                 'merged_landmarks': self.num_merged, 'global_updates': self.graph.num_flushes,
-                'deferred_images': n_deferred,
+                'deferred_images': n_deferred, 'errors': self.num_errors,
+                'last_error': self.last_error,
                 'message': f'{self.num_pieces} map pieces, {n_deferred} images refined '
                            f'locally, waiting for the next global update'}
 
-    def save(self, directory) -> None:
-        """Save as a COLMAP model plus what rebuilds the graph (see persistence)."""
+    def observations(self) -> Dict[Hashable, ImageObservation]:
+        """Return every image received so far: image id -> its observation."""
+        return {i: img.obs for i, img in self.images.items()}
+
+    def revision(self) -> tuple:
+        """Return a cheap value that differs whenever the map or its inputs may have changed.
+
+        It changes with each step, image, pending prior or pending match (a prior replaced or
+        matches added between two steps show at the next step).
+        """
+        g = self.graph
+        return (self._steps, len(self.by_idx), len(self.pending_priors),
+                len(self.pending_matches), len(self.tracks.pairs), g.num_flushes,
+                g.num_rebuilds)
+
+    def save(self, directory, extra: Optional[Dict[str, object]] = None) -> None:
+        """Save atomically as a COLMAP model plus what rebuilds the graph (see persistence).
+
+        ``extra`` (JSON-able) is saved with it; :func:`persistence.load_extra` reads it back.
+        """
         from cvdsfm_ros.core.mapping import persistence
-        persistence.save(self, directory)
+        persistence.save(self, directory, extra)
 
     @staticmethod
     def load(directory, config: Optional[MapperConfig] = None) -> 'Mapper':
-        """Load a map saved by :meth:`save`; mapping can continue."""
+        """Load a map saved by :meth:`save`; mapping can continue.
+
+        Raises persistence.MapFormatError, naming the file, for a missing or corrupt map.
+        """
         from cvdsfm_ros.core.mapping import persistence
         return persistence.load(directory, config)

@@ -3,15 +3,32 @@
 Layout of the directory::
 
     colmap/          cameras.bin, images.bin, points3D.bin (registered images, landmarks)
-    mapper.json      images, priors, image states, cameras, landmark tables, factor specs
-    arrays.npz       keypoints, matches, variable values (poses 4x4, landmarks xyz)
+    mapper.json      images, priors, image states, cameras, landmark tables, factor specs,
+                     pending priors and matches (of images not received yet), counters
+    arrays.npz       keypoints, matches, pending matches, variable values (poses 4x4,
+                     landmarks xyz)
+    extra.json       the caller's own state (optional; the mapper node: pending GPS priors)
+
+A save is atomic: everything is written to the hidden sibling ``.<name>.tmp`` and flushed to
+disk, then that folder takes the place of the old one in one step (an exchange of the two
+names where the system has one, else two renames; a load finds a map left between those two
+under ``.<name>.old``). The folder under the final name is always a whole map, the old one
+until the new one is complete.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import json
+import logging
+import os
+import shutil
+import time
+import zipfile
+import zlib
 from pathlib import Path
-from typing import Optional
+from typing import Any, Dict, Mapping, Optional
 
 import gtsam
 import numpy as np
@@ -23,14 +40,18 @@ from cvdsfm_ros.core.mapping.config import MapperConfig
 from cvdsfm_ros.core.mapping.graph import FactorSpec
 from cvdsfm_ros.core.types import Intrinsics
 
+LOG = logging.getLogger(__name__)
+
 FORMAT = 1
+META, ARRAYS, EXTRA = 'mapper.json', 'arrays.npz', 'extra.json'
 
 
 class MapFormatError(ValueError):
-    """A saved map is missing files or has an unknown format."""
+    """A saved map is missing files, unreadable or has an unknown format (names the file)."""
 
 
-def _prior_to_json(p) -> Optional[dict]:
+def prior_to_json(p) -> Optional[dict]:
+    """Return the JSON form of a PriorObservation (None stays None)."""
     if p is None:
         return None
     return {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad, 'cov': np.asarray(p.covariance).tolist(),
@@ -40,10 +61,44 @@ def _prior_to_json(p) -> Optional[dict]:
             np.atleast_1d(np.asarray(p.gps_sigma_m, float)).tolist()}
 
 
-def save(m, directory) -> None:
-    """Write mapper ``m`` to ``directory`` (created)."""
+def prior_from_json(image_id, d: Optional[dict]):
+    """Inverse of :func:`prior_to_json`."""
+    from cvdsfm_ros.core.mapping.incremental import PriorObservation
+    if d is None:
+        return None
+    return PriorObservation(image_id, d['x'], d['y'], d['yaw'], np.array(d['cov'], float),
+                            d['confidence'],
+                            None if d['gps'] is None else np.array(d['gps'], float),
+                            None if d['gps_sigma'] is None else np.array(d['gps_sigma'], float))
+
+
+def save(m, directory, extra: Optional[Mapping[str, Any]] = None) -> None:
+    """Write mapper ``m`` to ``directory`` atomically; ``extra`` (JSON-able) goes to extra.json.
+
+    On any error the folder under ``directory`` is left as it was (and the exception raised).
+    """
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
+    if d.exists() and not d.is_dir():
+        raise MapFormatError(f'{d} is a file, not a map folder')
+    d.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _sibling(d, 'tmp')
+    if tmp.exists():
+        shutil.rmtree(tmp)  # left by a save that was cut off
+    tmp.mkdir()
+    try:
+        _write(m, tmp, extra)
+        _fsync_tree(tmp)
+        _replace(tmp, d)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _sibling(d: Path, what: str) -> Path:
+    return d.parent / f'.{d.name}.{what}'
+
+
+def _write(m, d: Path, extra: Optional[Mapping[str, Any]]) -> None:
     arrays = {}
     images = []
     for img in m.by_idx:
@@ -56,12 +111,16 @@ def save(m, directory) -> None:
                        else float(o.altitude_agl_m),
                        'intrinsics': None if intr is None else
                        [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
-                       'prior': _prior_to_json(img.prior), 'state': img.state,
+                       'prior': prior_to_json(img.prior), 'state': img.state,
                        'slot': img.slot, 'n_map_matches': img.n_map_matches,
                        'steps_waited': img.steps_waited, 'prior_outlier': img.prior_outlier})
     pairs = sorted(m.tracks.pairs)
     for n, (a, b) in enumerate(pairs):
         arrays[f'm_{n}'] = m.tracks.pairs[(a, b)]
+    pending = []
+    for n, (a, b, idx) in enumerate(m.pending_matches):
+        arrays[f'pm_{n}'] = np.asarray(idx, np.int64).reshape(-1, 2)
+        pending.append([a, b])
     keys, poses, pkeys, points = [], [], [], []
     est = m.graph.estimate
     for k in est.keys():
@@ -75,21 +134,122 @@ def save(m, directory) -> None:
     arrays['poses'] = np.array(poses).reshape(-1, 4, 4)
     arrays['point_keys'] = np.array(pkeys, dtype=np.uint64)
     arrays['points'] = np.array(points).reshape(-1, 3)
-    np.savez_compressed(d / 'arrays.npz', **arrays)
+    with open(d / ARRAYS, 'wb') as f:
+        np.savez_compressed(f, **arrays)
     meta = {'format': FORMAT, 'config': cfgmod.to_dict(m.cfg), 'images': images,
             'pairs': [[a, b] for a, b in pairs], 'initialized': m.initialized,
             'alignment': None if m.alignment is None else
             [m.alignment[0], m.alignment[1].tolist(), m.alignment[2].tolist()],
             'next_slot': m.next_slot, 'next_lm': m.next_lm, 'num_rejected': m.num_rejected,
             'num_registrations': m.num_registrations,
+            'num_pieces': m.num_pieces, 'num_merged': m.num_merged,
+            'init_tried': [[a, b, n] for (a, b), n in m._init_tried.items()],
+            'focal_next': dict(m._focal_next),
             'landmarks': {str(lm): {str(i): kp for i, kp in obs.items()}
                           for lm, obs in m._lm_table.items()},
             'specs': [[i, s.to_json()] for i, s in sorted(m.graph.specs.items())],
-            'pending_priors': [[k, _prior_to_json(p)] for k, p in m.pending_priors.items()],
+            'pending_priors': [[k, prior_to_json(p)] for k, p in m.pending_priors.items()],
+            'pending_matches': pending,
             'cameras': {v: {'K': np.asarray(K).tolist(), 'calibrated': m.calibrated[v]}
                         for v, (_, K, _, _) in m.cameras.items()}}
-    (d / 'mapper.json').write_text(json.dumps(meta))
+    (d / META).write_text(json.dumps(meta))
+    if extra is not None:
+        (d / EXTRA).write_text(json.dumps(dict(extra)))
     _write_colmap(m, d / 'colmap')
+
+
+def _fsync_tree(root: Path) -> None:
+    """Flush every file and folder under ``root`` (itself included) to disk."""
+    for dirpath, _, files in os.walk(root, topdown=False):
+        for name in files:
+            fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _fsync_dir(Path(dirpath))
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:  # a system that cannot open folders (Windows)
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the names of two paths in one step (Linux renameat2); False where unsupported."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    if fn(_AT_FDCWD, os.fsencode(str(a)), _AT_FDCWD, os.fsencode(str(b)),
+          _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _replace(tmp: Path, d: Path) -> None:
+    """Put the finished folder ``tmp`` in the place of ``d`` (whole old map or whole new)."""
+    if not d.exists() or (d.is_dir() and not any(d.iterdir())):
+        os.replace(tmp, d)
+    elif _exchange(tmp, d):
+        shutil.rmtree(tmp)  # now the old map
+    else:
+        old = _sibling(d, 'old')
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(d, old)
+        os.replace(tmp, d)
+        shutil.rmtree(old)
+    _fsync_dir(d.parent)
+
+
+def holds_map(directory) -> bool:
+    """Whether ``directory`` holds a saved map (its mapper.json)."""
+    return (Path(directory) / META).is_file()
+
+
+def rotate(directory) -> Optional[Path]:
+    """Move a map saved in ``directory`` aside to ``<directory>.<UTC time>``; return that path.
+
+    Returns None when there is nothing to move (no folder, or an empty one). Raises
+    MapFormatError when ``directory`` is a file or a non-empty folder that holds no map (a
+    save would replace it whole).
+    """
+    d = Path(directory)
+    if not d.exists():
+        return None
+    if not d.is_dir():
+        raise MapFormatError(f'{d} is a file, not a map folder')
+    if not holds_map(d):
+        if any(d.iterdir()):
+            raise MapFormatError(f'{d} is not empty and holds no map ({META} missing): a save '
+                                 'would replace it; choose another folder')
+        return None
+    stamp = time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())
+    target = d.with_name(f'{d.name}.{stamp}')
+    n = 1
+    while target.exists():
+        target = d.with_name(f'{d.name}.{stamp}.{n}')
+        n += 1
+    os.replace(d, target)
+    _fsync_dir(d.parent)
+    return target
 
 
 def _write_colmap(m, path: Path) -> None:
@@ -111,25 +271,79 @@ def _write_colmap(m, path: Path) -> None:
     pc.write_model(path, cams, images, points)
 
 
-def _prior_from_json(image_id, d):
-    from cvdsfm_ros.core.mapping.incremental import PriorObservation
-    if d is None:
-        return None
-    return PriorObservation(image_id, d['x'], d['y'], d['yaw'], np.array(d['cov']),
-                            d['confidence'], None if d['gps'] is None else np.array(d['gps']),
-                            None if d['gps_sigma'] is None else np.array(d['gps_sigma']))
+class _Arrays:
+    """The arrays of arrays.npz; a missing one raises MapFormatError naming the file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                self.data = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+            raise MapFormatError(f'{path}: unreadable ({type(e).__name__}: {e})') from None
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self.data:
+            raise MapFormatError(f'{self.path}: array {key!r} missing')
+        return self.data[key]
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise MapFormatError(f'{path} is missing') from None
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise MapFormatError(f'{path}: unreadable ({type(e).__name__}: {e})') from None
+
+
+def _recover(d: Path) -> None:
+    """Put back a map that a save cut off between its two renames left under .<name>.old."""
+    old = _sibling(d, 'old')
+    if not d.exists() and holds_map(old):
+        LOG.warning('%s is missing; restoring the map an interrupted save left in %s', d, old)
+        os.replace(old, d)
+
+
+def load_extra(directory) -> Dict[str, Any]:
+    """Return what :func:`save` got as ``extra`` ({} when it got none)."""
+    path = Path(directory) / EXTRA
+    if not path.exists():
+        return {}
+    out = _read_json(path)
+    if not isinstance(out, dict):
+        raise MapFormatError(f'{path}: not a JSON object')
+    return out
 
 
 def load(directory, config: Optional[MapperConfig] = None):
-    """Read a map written by :func:`save`; returns a Mapper ready to continue."""
-    from cvdsfm_ros.core.mapping.incremental import ImageObservation, Mapper, _Img
+    """Read a map written by :func:`save`; returns a Mapper ready to continue.
+
+    Raises MapFormatError, naming the file, for a missing, unreadable or inconsistent one.
+    """
     d = Path(directory)
-    if not (d / 'mapper.json').is_file() or not (d / 'arrays.npz').is_file():
-        raise MapFormatError(f'{d} holds no saved map (mapper.json / arrays.npz missing)')
-    meta = json.loads((d / 'mapper.json').read_text())
-    if meta.get('format') != FORMAT:
-        raise MapFormatError(f'{d}: unknown map format {meta.get("format")!r}')
-    arr = np.load(d / 'arrays.npz')
+    _recover(d)
+    if not d.is_dir():
+        raise MapFormatError(f'{d}: no such map folder')
+    meta_path = d / META
+    meta = _read_json(meta_path)
+    if not isinstance(meta, dict) or meta.get('format') != FORMAT:
+        got = meta.get('format') if isinstance(meta, dict) else None
+        raise MapFormatError(f'{meta_path}: unknown map format {got!r}')
+    if not (d / ARRAYS).is_file():
+        raise MapFormatError(f'{d / ARRAYS} is missing')
+    arr = _Arrays(d / ARRAYS)
+    try:
+        return _build(meta, arr, config)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
+        if isinstance(e, MapFormatError):
+            raise
+        raise MapFormatError(f'{meta_path}: bad or inconsistent with {ARRAYS} '
+                             f'({type(e).__name__}: {e})') from None
+
+
+def _build(meta: dict, arr: _Arrays, config: Optional[MapperConfig]):
+    from cvdsfm_ros.core.mapping.incremental import ImageObservation, Mapper, _Img
     cfg = config or cfgmod.from_dict(MapperConfig, meta['config'])
     m = Mapper(cfg)
     for n, im in enumerate(meta['images']):
@@ -141,7 +355,7 @@ def load(directory, config: Optional[MapperConfig] = None):
                              im['width'], im['height'], arr[f'kp_{n}'],
                              im.get('altitude_agl_m'))  # absent in older maps
         cam_id = m._camera_for(o)
-        img = _Img(n, o, cam_id, _prior_from_json(im['id'], im['prior']), im['state'],
+        img = _Img(n, o, cam_id, prior_from_json(im['id'], im['prior']), im['state'],
                    im['slot'], im['n_map_matches'], im['steps_waited'])
         img.prior_outlier = bool(im.get('prior_outlier', False))  # absent in older maps
         m._terrain_sample(img)
@@ -168,7 +382,13 @@ def load(directory, config: Optional[MapperConfig] = None):
         m.alignment = (s, np.array(R), np.array(t))
     m.next_slot, m.next_lm = meta['next_slot'], meta['next_lm']
     m.num_rejected, m.num_registrations = meta['num_rejected'], meta['num_registrations']
-    m.pending_priors = {k: _prior_from_json(k, p) for k, p in meta['pending_priors']}
+    m.num_pieces = int(meta.get('num_pieces', 0))  # the rest: absent in older maps
+    m.num_merged = int(meta.get('num_merged', 0))
+    m._init_tried = {(int(a), int(b)): int(n) for a, b, n in meta.get('init_tried', [])}
+    m._focal_next = {str(v): int(n) for v, n in meta.get('focal_next', {}).items()}
+    m.pending_priors = {k: prior_from_json(k, p) for k, p in meta['pending_priors']}
+    m.pending_matches = [(a, b, np.asarray(arr[f'pm_{n}'], np.int64).reshape(-1, 2))
+                         for n, (a, b) in enumerate(meta.get('pending_matches', []))]
     vals = gtsam.Values()
     for k, T in zip(arr['pose_keys'], arr['poses']):
         vals.insert(int(k), ga.pose3(T))

@@ -26,8 +26,8 @@ FIX_T = 'sensor_msgs/msg/NavSatFix'
 
 
 def camera_frame_id(vehicle: str) -> str:
-    """TF frame of a vehicle's camera (optical convention)."""
-    return f'{vehicle}_camera_optical'
+    """TF frame of a vehicle's camera (optical convention), as the mapper's TF names it."""
+    return f'{vehicle}/camera_optical'
 
 
 class BagWriter:

@@ -199,8 +199,13 @@ def _write_world_json(out_dir: Path, scene: Scene, samples: List[CameraSample], 
     cfg = scene.config
     vehicles = {}
     for s in samples:
+        # The camera on the body (REP-103 roll, pitch, yaw): ground cameras are mounted at the
+        # configured pitch; drone cameras hang on a gimbal, nominally straight down.
+        rpy = [0.0, -cfg.ground_pitch_deg, 0.0] if s.kind == 'ground' else [0.0, 90.0, 0.0]
         v = vehicles.setdefault(s.vehicle, {'kind': s.kind, 'num_frames': 0,
                                             'frame_id': camera_frame_id(s.vehicle),
+                                            'base_frame': f'{s.vehicle}/base_link',
+                                            'camera_mount_rpy_deg': rpy,
                                             'topics': _topics(s.vehicle, compressed)})
         v['num_frames'] += 1
     doc = {

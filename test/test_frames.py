@@ -1,0 +1,58 @@
+"""Camera mount and body poses (REP-103 axes), with covariances checked by sampling."""
+
+import numpy as np
+
+from cvdsfm_ros.core.frames import (R_LINK_OPTICAL, body_pose, mount_transform, rpy_matrix,
+                                    rpy_of_matrix)
+
+
+def _exp(w):
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])  # noqa: N806
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def test_mount_pitch_down_looks_down_and_body_comes_back_level():
+    """A camera pitched 5 deg down on a level car heading 30 deg: body RPY (0, 0, 30) deg."""
+    mount = mount_transform([1.5, 0.0, 1.2], np.radians([0.0, 5.0, 0.0]))
+    view = mount[:3, :3][:, 2]  # optical axis in the body
+    assert view[0] > 0.99 and view[2] < -0.08  # forward and down
+    T_map_base = np.eye(4)  # noqa: N806
+    T_map_base[:3, :3] = rpy_matrix(0.0, 0.0, np.radians(30.0))
+    T_map_base[:3, 3] = [10.0, -4.0, 50.0]
+    T_map_opt = T_map_base @ mount  # noqa: N806
+    T, cov = body_pose(T_map_opt, None, mount)  # noqa: N806
+    assert cov is None
+    np.testing.assert_allclose(T, T_map_base, atol=1e-12)
+    np.testing.assert_allclose(np.degrees(rpy_of_matrix(T[:3, :3])), [0.0, 0.0, 30.0],
+                               atol=1e-9)
+    # the identity mount: optical = camera_link rotated, at the body origin
+    np.testing.assert_allclose(mount_transform([0, 0, 0], [0, 0, 0])[:3, :3], R_LINK_OPTICAL)
+
+
+def test_body_covariance_matches_sampling():
+    """Position and rotation noise of the camera, carried to a body 2 m away, by sampling."""
+    rng = np.random.default_rng(0)
+    mount = mount_transform([2.0, 0.5, 1.0], np.radians([3.0, 10.0, -20.0]))
+    T_map_opt = np.eye(4)  # noqa: N806
+    T_map_opt[:3, :3] = rpy_matrix(0.1, -0.2, 1.0) @ R_LINK_OPTICAL
+    T_map_opt[:3, 3] = [5.0, 6.0, 7.0]
+    A = rng.normal(size=(6, 6)) * 0.02  # noqa: N806
+    cov = A @ A.T + np.diag([0.01, 0.02, 0.03, 1e-4, 2e-4, 3e-4])
+    T0, cov_b = body_pose(T_map_opt, cov, mount)  # noqa: N806
+    samples = rng.multivariate_normal(np.zeros(6), cov, 20000)
+    errs = []
+    for s in samples:
+        T = T_map_opt.copy()  # noqa: N806
+        T[:3, 3] += s[:3]
+        T[:3, :3] = _exp(s[3:]) @ T[:3, :3]
+        Tb, _ = body_pose(T, None, mount)  # noqa: N806
+        dR = Tb[:3, :3] @ T0[:3, :3].T  # noqa: N806
+        w = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2
+        errs.append(np.r_[Tb[:3, 3] - T0[:3, 3], w])
+    emp = np.cov(np.array(errs).T)
+    assert np.allclose(cov_b, emp, atol=0.05 * np.abs(cov_b).max())
+    assert not np.allclose(cov, emp, atol=0.05 * np.abs(cov_b).max())  # the lever arm matters

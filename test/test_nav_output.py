@@ -1,0 +1,187 @@
+"""The pose topic as a navigation stack sees it: a consumer in another process, real DDS.
+
+The tiny world is replayed through the whole graph while a consumer subscribes to every
+vehicle's pose topic with default QoS and to /tf and /tf_static; NO_FIX messages at (0, 0, 0)
+are mixed into the ground vehicle's fixes.
+"""
+
+import argparse
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import REPO, child_env
+
+rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is a required dependency')
+
+
+@pytest.fixture(scope='module')
+def replay(tmp_path_factory):
+    """Run the graph on the tiny world; return what the consumer captured and the node logs."""
+    from rclpy.qos import QoSProfile, qos_profile_sensor_data
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from sensor_msgs.msg import NavSatFix
+
+    from cvdsfm_ros.cli.demo import _params, _world
+    from cvdsfm_ros.launcher import GRAPH_NODES, Launcher
+    from cvdsfm_ros.msg import CameraPose
+    from cvdsfm_ros.nodes.common import LATCHED_QOS, RELIABLE_QOS
+    out = tmp_path_factory.mktemp('nav')
+    args = argparse.Namespace(out=out, preset='tiny', seed=3, regenerate=False,
+                              features='sift+nn')
+    world = _world(args)
+    params = _params(world, args, out / 'params.yaml')
+    log_path = out / 'nodes.log'
+    rclpy.init()
+    node = rclpy.create_node('nav_consumer')
+    got = {'pose': {}, 'camera': [], 'tf': [], 'tf_static': []}
+    for v in ('ground0', 'drone0'):
+        got['pose'][v] = []
+        node.create_subscription(PoseWithCovarianceStamped, f'/{v}/localization/pose',
+                                 got['pose'][v].append, QoSProfile(depth=10))
+    node.create_subscription(CameraPose, '/localization/camera_poses', got['camera'].append,
+                             RELIABLE_QOS)
+    have_tf = True
+    try:
+        from tf2_msgs.msg import TFMessage
+        node.create_subscription(TFMessage, '/tf', got['tf'].append, QoSProfile(depth=100))
+        node.create_subscription(TFMessage, '/tf_static', got['tf_static'].append, LATCHED_QOS)
+    except ImportError:
+        have_tf = False
+    no_fix = node.create_publisher(NavSatFix, '/ground0/fix', qos_profile_sensor_data)
+    with open(log_path, 'w') as log:
+        launcher = Launcher(GRAPH_NODES, params, out=log)
+        launcher.start()
+        try:
+            play = subprocess.Popen([sys.executable, '-m', 'cvdsfm_ros.cli', 'play',
+                                     str(world / 'bag_mcap'), '--rate', '1',
+                                     '--wait-for-subscribers', '20', '--start-delay', '3'],
+                                    cwd=REPO, env=child_env(), stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.STDOUT)
+            deadline = time.monotonic() + 150
+            while play.poll() is None and time.monotonic() < deadline:
+                fix = NavSatFix()  # STATUS_NO_FIX at (0, 0, 0), stamped now
+                fix.status.status = -1
+                fix.header.stamp = node.get_clock().now().to_msg()
+                no_fix.publish(fix)
+                rclpy.spin_once(node, timeout_sec=0.1)
+            settle = time.monotonic() + 25
+            last = -1
+            while time.monotonic() < settle:
+                end = time.monotonic() + 3
+                while time.monotonic() < end:
+                    rclpy.spin_once(node, timeout_sec=0.1)
+                if len(got['camera']) == last:
+                    break
+                last = len(got['camera'])
+        finally:
+            launcher.stop()
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return world, got, have_tf, log_path.read_text(), launcher
+
+
+def _truth(world):
+    from cvdsfm_ros.core.dataset_io import load_dataset
+    ds = load_dataset(world)
+    return {f'{f.vehicle}/{f.stamp_ns}': f for f in ds.frames}
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_one_measurement_per_image_in_order_in_the_map_frame(replay):
+    """Stamps unique and increasing per vehicle; one message per localized image; frame map."""
+    world, got, _, log, _ = replay
+    localized = {}
+    for m in got['camera']:
+        localized.setdefault(m.vehicle, set()).add(m.header.stamp.sec * 10 ** 9 +
+                                                   m.header.stamp.nanosec)
+    assert sum(len(s) for s in localized.values()) >= 10, 'too few localized images'
+    for v, msgs in got['pose'].items():
+        stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in msgs]
+        assert stamps == sorted(set(stamps)), f'{v}: stamps repeat or go back'
+        assert set(stamps) <= localized.get(v, set())
+        # an image missing there was localized after a newer one of its vehicle (late)
+        late = localized.get(v, set()) - set(stamps)
+        assert all(t < max(stamps) for t in late), (v, sorted(late), stamps)
+        assert len(stamps) >= 0.6 * len(localized.get(v, ())), (v, len(stamps))
+        assert all(m.header.frame_id == 'map' for m in msgs)
+        for m in msgs:
+            cov = np.reshape(m.pose.covariance, (6, 6))
+            assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > 0
+    camera_msgs = len(got['camera'])
+    pose_msgs = sum(len(m) for m in got['pose'].values())
+    print(f'camera poses: {camera_msgs} messages; pose topics: {pose_msgs} messages for '
+          f'{sum(len(s) for s in localized.values())} localized images')
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_body_pose_of_ground_images_is_level_and_heads_right(replay):
+    """Registered ground images: body orientation within 5 deg of the true body's."""
+    from cvdsfm_ros.core.frames import rpy_of_matrix
+    from cvdsfm_ros.core.rotations import matrix_from_quat
+    from cvdsfm_ros.nodes.configs import VehiclesConfig
+    world, got, _, _, _ = replay
+    truth = _truth(world)
+    import json
+    meta = json.loads((world / 'world.json').read_text())
+    names = list(meta['vehicles'])
+    vc = VehiclesConfig(names=tuple(names),
+                        kinds=tuple(meta['vehicles'][v]['kind'] for v in names),
+                        camera_mount_rpy_deg=tuple(x for v in names for x in
+                                                   meta['vehicles'][v]['camera_mount_rpy_deg']))
+    mount = vc.mount('ground0')
+    registered = {m.image_id for m in got['camera'] if m.mode == m.MODE_REGISTERED}
+    checked, errors, rp = 0, [], []
+    for m in got['pose']['ground0']:
+        iid = f'ground0/{m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec}'
+        if iid not in registered:
+            continue
+        q = m.pose.pose.orientation
+        R = matrix_from_quat(np.array([q.w, q.x, q.y, q.z]))  # noqa: N806
+        T_true = np.asarray(truth[iid].T_map_cam, float) @ np.linalg.inv(mount)  # noqa: N806
+        dR = R.T @ T_true[:3, :3]  # noqa: N806
+        errors.append(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        roll, pitch, _ = np.degrees(rpy_of_matrix(R))
+        print(iid, 'roll pitch', roll, pitch, 'err', errors[-1])
+        rp.append((iid, roll, pitch))
+        checked += 1
+    assert checked >= 3, 'too few registered ground images on the pose topic'
+    assert all(abs(r) < 5.0 and abs(p) < 5.0 for _, r, p in rp), rp
+    assert max(errors) < 5.0, errors
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_no_fix_messages_do_not_move_poses_and_the_graph_stops_cleanly(replay):
+    """NO_FIX at (0, 0, 0) was sent all along: every pose within metres of the truth."""
+    world, got, _, log, launcher = replay
+    truth = _truth(world)
+    for m in got['camera']:
+        t = np.asarray(truth[m.image_id].T_map_cam, float)[:3, 3]
+        p = m.pose.pose.position
+        assert np.hypot(p.x - t[0], p.y - t[1]) < 20.0, m.image_id
+    assert 'fix: no fix' in log or 'no fix' in log
+    for bad in ('terminate called', 'Aborted at', 'stack trace', 'Traceback'):
+        assert bad not in log, log[-3000:]
+    assert all(p.popen.returncode == 0 for p in launcher.procs), \
+        [(p.name, p.popen.returncode) for p in launcher.procs]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_tf_resolves_map_to_base_link(replay):
+    """The project's own TF messages: map -> ground0/base_link and the camera mount."""
+    _, got, have_tf, _, _ = replay
+    if not have_tf:
+        pytest.skip('tf2_msgs is not installed in this environment (the build generates it)')
+    dynamic = {(t.header.frame_id, t.child_frame_id) for m in got['tf'] for t in m.transforms}
+    static = {(t.header.frame_id, t.child_frame_id) for m in got['tf_static']
+              for t in m.transforms}
+    assert ('map', 'ground0/base_link') in dynamic, dynamic
+    assert ('ground0/base_link', 'ground0/camera_optical') in static, static
+    assert ('earth', 'map') in static
