@@ -25,8 +25,24 @@ $(DEPS_STAMP): requirements.txt constraints.txt
 
 install: $(INSTALL_STAMP)
 
-$(INSTALL_STAMP): $(DEPS_STAMP) CMakeLists.txt package.xml setup.py setup.cfg $(SOURCES)
-	@# The rosidl interfaces, generated and installed into the venv prefix by CMake ...
+$(INSTALL_STAMP): $(DEPS_STAMP) CMakeLists.txt package.xml setup.py setup.cfg $(SOURCES) \
+    $(shell find interfaces -type f 2>/dev/null)
+	@# tf2_msgs (for /tf, /tf_static) has no pip wheel: generate the vendored definitions in
+	@# interfaces/tf2_msgs into the venv, unless the tf2_msgs that imports is another one (a
+	@# system ROS 2's; exit 3 below). Ours carries share/tf2_msgs/vendored_by_cvdsfm_ros.
+	@mkdir -p build
+	@rc=0; $(PY) -c 'import pathlib, sys, tf2_msgs.msg as m; p = pathlib.Path(m.__file__).parents[5]; \
+	  sys.exit(0 if (p / "share/tf2_msgs/vendored_by_cvdsfm_ros").is_file() else 3)' \
+	  2>/dev/null || rc=$$?; \
+	if [ $$rc -eq 3 ]; then echo "tf2_msgs: using $$($(PY) -c 'import tf2_msgs; print(tf2_msgs.__path__[0])')"; \
+	else echo "tf2_msgs: generating interfaces/tf2_msgs into $(VENV)"; \
+	  { cmake -S interfaces/tf2_msgs -B build/tf2_msgs -G Ninja \
+	      -DCMAKE_INSTALL_PREFIX=$(abspath $(VENV)) -DPython3_EXECUTABLE=$(abspath $(PY)) \
+	      -DBUILD_TESTING=OFF && cmake --build build/tf2_msgs && \
+	    cmake --install build/tf2_msgs; } > build/tf2_msgs.log 2>&1 || \
+	  { tail -50 build/tf2_msgs.log; exit 1; }; fi
+	@# The rosidl interfaces, generated and installed into the venv prefix by CMake, and
+	@# lib/cvdsfm_ros/<node> for `ros2 run` ...
 	@mkdir -p $(BUILD)
 	cmake -S . -B $(BUILD) -G Ninja -DCMAKE_INSTALL_PREFIX=$(abspath $(VENV)) \
 	  -DPython3_EXECUTABLE=$(abspath $(PY)) -DBUILD_TESTING=OFF \
