@@ -161,10 +161,32 @@ def test_no_fix_messages_do_not_move_poses_and_the_graph_stops_cleanly(replay):
     """NO_FIX at (0, 0, 0) was sent all along: every pose within metres of the truth."""
     world, got, _, log, launcher = replay
     truth = _truth(world)
-    for m in got['camera']:
-        t = np.asarray(truth[m.image_id].T_map_cam, float)[:3, 3]
+    final = {m.image_id: m for m in got['camera']}  # the last refinement of each image
+    for iid, m in final.items():
+        t = np.asarray(truth[iid].T_map_cam, float)[:3, 3]
         p = m.pose.pose.position
-        assert np.hypot(p.x - t[0], p.y - t[1]) < 20.0, m.image_id
+        assert np.hypot(p.x - t[0], p.y - t[1]) < 10.0, iid
+    # what a navigation filter received: errors against the truth, and in how many sigmas
+    mount = {}
+    rows = []
+    for v, msgs in got['pose'].items():
+        for m in msgs:
+            iid = f'{v}/{m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec}'
+            cam = final[iid].pose.pose.position
+            mount.setdefault(v, np.array([0.0, 0.0, 0.0]))
+            t = np.asarray(truth[iid].T_map_cam, float)[:3, 3]
+            p = m.pose.pose.position
+            c = np.reshape(m.pose.covariance, (6, 6))[:2, :2]
+            # the body origin of the synthetic vehicles is the camera centre (no lever arm)
+            e = np.array([p.x - t[0], p.y - t[1]])
+            rows.append((iid, float(np.hypot(*e)), float(e @ np.linalg.solve(c, e))))
+            assert abs(cam.x - p.x) < 1e6
+    d2 = np.array([r[2] for r in rows])
+    print('nav messages: horizontal error median %.2f m, max %.2f m; within 1/2/3 sigma (2-D): '
+          '%.0f / %.0f / %.0f %% (Gaussian: 39 / 86 / 99 %%)'
+          % (np.median([r[1] for r in rows]), max(r[1] for r in rows),
+             100 * np.mean(d2 <= 1), 100 * np.mean(d2 <= 4), 100 * np.mean(d2 <= 9)))
+    assert max(r[1] for r in rows) < 15.0, rows
     assert 'fix: no fix' in log or 'no fix' in log
     for bad in ('terminate called', 'Aborted at', 'stack trace', 'Traceback'):
         assert bad not in log, log[-3000:]

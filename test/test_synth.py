@@ -187,8 +187,8 @@ def test_bags_hold_the_folder(world):
         with Reader(world / bag) as reader:
             topics = {c.topic for c in reader.connections}
             assert topics == {f'/{v}/{t}' for v in ('ground0', 'drone0')
-                              for t in ('image', 'camera_info', 'fix')}
-            images, infos, fixes, times = [], [], [], []
+                              for t in ('image', 'camera_info', 'fix', 'heading')}
+            images, infos, fixes, headings, times = [], [], [], [], []
             for conn, stamp, raw in reader.messages():
                 msg = ts.deserialize_cdr(raw, conn.msgtype)
                 times.append(stamp)
@@ -199,11 +199,18 @@ def test_bags_hold_the_folder(world):
                     images.append((key, msg))
                 elif conn.topic.endswith('/camera_info'):
                     infos.append((key, msg))
+                elif conn.topic.endswith('/heading'):
+                    headings.append((key, msg))
                 else:
                     fixes.append((key, msg))
         assert times == sorted(times)
         assert [k for k, _ in images] == [(r['vehicle'], r['stamp_ns']) for r in rows]
-        for (key, img), (_, info), (_, fix), r in zip(images, infos, fixes, rows):
+        assert len(headings) == len(rows)
+        for (key, img), (_, info), (_, fix), (_, imu), r in zip(images, infos, fixes, headings,
+                                                                  rows):
+            q = imu.orientation  # a yaw-only body orientation: the compass heading
+            assert abs(gnss.wrap_angle(2 * np.arctan2(q.z, q.w) - r['heading_rad'])) < 1e-6
+            assert np.isclose(np.sqrt(imu.orientation_covariance[8]), r['heading_sigma_rad'])
             want = read_rgb(world / 'images' / r['name'])
             assert img.encoding == 'rgb8' and img.header.frame_id == f'{r["vehicle"]}' \
                 '/camera_optical'

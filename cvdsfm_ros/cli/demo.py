@@ -43,8 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _world(args: argparse.Namespace) -> Path:
     world = args.out / f'world_{args.preset}_{args.seed}'
     if (world / 'world.json').exists() and not args.regenerate:
-        print(f'[demo] reusing the synthetic world in {world}', flush=True)
-        return world
+        meta = json.loads((world / 'world.json').read_text())
+        if all('heading' in v.get('topics', {}) for v in meta.get('vehicles', {}).values()):
+            print(f'[demo] reusing the synthetic world in {world}', flush=True)
+            return world
+        print('[demo] the world there was written by an older version (no heading topic): '
+              'rendering it again', flush=True)
     from cvdsfm_ros.core.synth.config import PRESETS
     from cvdsfm_ros.core.synth.writer import generate
     if args.preset not in PRESETS:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Any, Dict, List, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 from cvdsfm_ros.core.config import cfg_field
 
@@ -42,6 +42,11 @@ class VehiclesConfig:
                           read_only=True)
     fix_topic: str = _f('fix', 'NavSatFix topic under each namespace')
     camera_info_topic: str = _f('camera_info', 'CameraInfo topic under each namespace')
+    heading_topic: str = _f('heading', 'sensor_msgs/Imu under each namespace whose yaw is a '
+                            'heading measurement (compass, dual-antenna GNSS) with its variance '
+                            'in orientation_covariance[8]; empty: none', read_only=True)
+    heading_max_age_s: float = _f(1.0, 'a heading this close in time to an image is its heading',
+                                  min=0.0, max=60.0)
     fix_max_distance_m: float = _f(50000.0, 'fixes farther than this from the datum are '
                                    'rejected as bad input', min=1.0, max=2.0e7)
     fix_default_sigma_m: float = _f(5.0, 'horizontal sigma of a fix whose covariance is '
@@ -84,6 +89,14 @@ class VehiclesConfig:
     def camera_frame(self, vehicle: str) -> str:
         """Return the optical frame id of a vehicle's camera."""
         return f'{vehicle.strip("/")}/camera_optical'
+
+    def pitch_down_deg(self, vehicle: str) -> Optional[float]:
+        """Return the camera's pitch below the horizon on a level body, None without mounts."""
+        if not self.camera_mount_rpy_deg:
+            return None
+        import math
+        z = self.mount(vehicle)[:3, 2]  # the optical axis in the body frame
+        return math.degrees(math.asin(max(-1.0, min(1.0, -float(z[2])))))
 
     def mount(self, vehicle: str) -> Any:
         """Return ``T_base_optical`` (4x4) of a vehicle's camera."""
@@ -193,6 +206,10 @@ class MapperNodeConfig:
     odom_topic: str = _f('', 'nav_msgs/Odometry under each namespace (e.g. odom): when set, TF '
                          'gets map -> <odometry frame> (REP-105) instead of map -> base_frame',
                          read_only=True)
+    nav_gps_gate: float = _f(13.8, 'a pose goes to the nav topics only when its squared '
+                             'Mahalanobis distance to the image\'s GNSS fix (2-D, both '
+                             'covariances) is at most this (13.8: 99.9%; 0: no check)',
+                             min=0.0, max=1.0e6)
     odom_max_gap_s: float = _f(0.1, 'largest time between an image and the odometry used for '
                                'its map -> odom', min=0.0, max=10.0)
     earth_frame: str = _f('earth', 'frame id of the ECEF frame for the static datum TF')

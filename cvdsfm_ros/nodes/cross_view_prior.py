@@ -24,7 +24,7 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config,
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import (camera_info_to_intrinsics, covariance3_to_list,
                                           tile_from_msg)
-from cvdsfm_ros.nodes.fixes import FixBuffer, MapPoseBuffer
+from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer, MapPoseBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
 from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
                                      image_input_problem)
@@ -54,6 +54,7 @@ class CrossViewPriorNode(Node):
         self.errors = ErrorLog(self.get_logger())
         self.stamp_gate = StampGate()
         self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
+        self.headings = HeadingBuffer(self.vehicles, self.rejects)
         self.priors_valid = self.priors_invalid = 0
         self.map_poses = MapPoseBuffer(self.vehicles.names, self.cfg.map_pose_speed_mps,
                                        math.radians(self.cfg.map_pose_yaw_rate_deg_s))
@@ -91,7 +92,7 @@ class CrossViewPriorNode(Node):
 
     def _subscribe(self) -> None:
         from cvdsfm_ros.msg import CameraPose
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, NavSatFix
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
         if self.cfg.map_pose_topic:
             self.create_subscription(CameraPose, self.cfg.map_pose_topic,
                                      lambda m: self.map_poses.add(m.vehicle, m), RELIABLE_QOS)
@@ -109,6 +110,10 @@ class CrossViewPriorNode(Node):
             self.create_subscription(
                 NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
                 lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
+            if self.vehicles.heading_topic:
+                self.create_subscription(
+                    Imu, vehicle_topic(vehicle, self.vehicles.heading_topic),
+                    lambda m, v=vehicle: self.headings.add(v, m), SENSOR_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         problem = camera_info_problem(msg)
@@ -195,7 +200,10 @@ class CrossViewPriorNode(Node):
             gps_xy, sigma = coarse.enu_m[:2], coarse.sigma_h_m
             altitude = self._height_above_terrain(vehicle, kind, coarse.enu_m, fix is not None,
                                                   coarse.sigma_h_m)
-        if fix is None and coarse is not None and np.isfinite(coarse.sigma_yaw_rad) and \
+        compass = self.headings.nearest(vehicle, stamp_ns)
+        if compass is not None:  # a heading measurement, as offline
+            heading, heading_sigma = compass.yaw_rad, compass.sigma_rad
+        elif fix is None and coarse is not None and np.isfinite(coarse.sigma_yaw_rad) and \
                 coarse.sigma_yaw_rad < math.pi / 2:
             heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
         pitch = self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None

@@ -21,7 +21,7 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, i
                                      run_node, stamp_to_ns, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
-from cvdsfm_ros.nodes.fixes import FixBuffer
+from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
 from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
                                      image_input_problem)
@@ -39,6 +39,7 @@ class _Seen:
     features: Any
     K: Optional[np.ndarray]  # noqa: N815
     position_m: Optional[np.ndarray]
+    view_direction: Optional[np.ndarray] = None
 
 
 class _SeenImages:
@@ -93,6 +94,8 @@ class FeatureMatcher(Node):
         self.errors = ErrorLog(self.get_logger())
         self.stamp_gate = StampGate()
         self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
+        self.headings = HeadingBuffer(self.vehicles, self.rejects)
+        self.kinds = self.vehicles.kind_of()
         try:
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
             from cvdsfm_ros.core.features.config import PairConfig
@@ -111,7 +114,7 @@ class FeatureMatcher(Node):
                                f'{", ".join(self.vehicles.names)}')
 
     def _subscribe(self) -> None:
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, NavSatFix
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
         for vehicle in self.vehicles.names:
             topic = vehicle_topic(vehicle, self.vehicles.image_topic)
             if self.vehicles.compressed:
@@ -126,6 +129,10 @@ class FeatureMatcher(Node):
             self.create_subscription(
                 NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
                 lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
+            if self.vehicles.heading_topic:
+                self.create_subscription(
+                    Imu, vehicle_topic(vehicle, self.vehicles.heading_topic),
+                    lambda m, v=vehicle: self.headings.add(v, m), SENSOR_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         problem = camera_info_problem(msg)
@@ -144,8 +151,7 @@ class FeatureMatcher(Node):
             iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
             self.rejects.refuse('image', f'image {iid}', problem)
             return
-        fix = self.fixes.latest(vehicle)
-        self.worker.put((vehicle, msg, None if fix is None else fix.enu_m), vehicle)
+        self.worker.put((vehicle, msg, None), vehicle)
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg, _ = item
@@ -166,18 +172,26 @@ class FeatureMatcher(Node):
     def _process(self, item: Any) -> None:
         from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
         from cvdsfm_ros.core.features.verify import verify_matches
-        vehicle, msg, position = item
+        from cvdsfm_ros.core.pipeline import view_direction
+        vehicle, msg, _ = item
         image = self._decode(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
         iid = image_id(vehicle, stamp_ns)
+        # the fix and heading of the image's instant (they may arrive just after it)
+        fix = self.fixes.nearest(vehicle, stamp_ns, self.vehicles.heading_max_age_s, 0.2) or \
+            self.fixes.latest(vehicle)
+        position = None if fix is None else fix.enu_m
+        heading = self.headings.nearest(vehicle, stamp_ns)
+        direction = view_direction(self.kinds.get(vehicle, 'ground'),
+                                   None if heading is None else heading.yaw_rad)
         feats = self.pipeline.extract(image)
         intr = self.intrinsics.get(vehicle)
         K = intr.K if intr is not None else None  # noqa: N806
         self.features_pub.publish(self._features_msg(msg.header, iid, vehicle, feats))
         with self.lock:
             earlier = self.seen.snapshot()
-        cands = [PairCandidate(s.image_id, s.position_m, None) for s in earlier]
-        chosen = select_pairs(PairCandidate(iid, position, None), cands,
+        cands = [PairCandidate(s.image_id, s.position_m, s.view_direction) for s in earlier]
+        chosen = select_pairs(PairCandidate(iid, position, direction), cands,
                               k_max=self.pair_cfg.k_max,
                               max_distance_m=self.pair_cfg.max_distance_m,
                               max_view_angle_deg=self.pair_cfg.max_view_angle_deg)
@@ -190,7 +204,7 @@ class FeatureMatcher(Node):
             v = verify_matches(other.features.keypoints, feats.keypoints, m, K_a=other.K, K_b=K)
             self.matches_pub.publish(self._matches_msg(msg.header, other_id, iid, m, v))
         with self.lock:
-            first_forgotten = self.seen.add(_Seen(iid, vehicle, feats, K, position))
+            first_forgotten = self.seen.add(_Seen(iid, vehicle, feats, K, position, direction))
         if first_forgotten:
             self.get_logger().info(f'keeping the newest {self.cfg.max_kept_images} images for '
                                    'pair selection: older ones are forgotten from now on')

@@ -92,6 +92,77 @@ class FixBuffer:
 
 
 @dataclass(frozen=True)
+class Heading:
+    """One heading measurement of a camera: stamp, ENU yaw of its optical axis and its sigma.
+
+    The yaw follows :func:`cvdsfm_ros.core.types.yaw_of_rotation` (the image's up direction for
+    a camera looking straight down), the convention of the cross-view priors and datasets.
+    """
+
+    stamp_ns: int
+    yaw_rad: float
+    sigma_rad: float
+
+
+class HeadingBuffer:
+    """Recent headings of each vehicle's camera, from sensor_msgs/Imu of the body (thread-safe).
+
+    The body's orientation (yaw measured; roll and pitch as given, level when their variance
+    says unknown) is carried to the camera through the vehicle's mount.
+    """
+
+    def __init__(self, vehicles: Any, rejects: Optional[RejectCounter] = None,
+                 maxlen: int = 200) -> None:
+        self.mounts = {v: vehicles.mount(v)[:3, :3] for v in vehicles.names}
+        self.max_age_s = float(vehicles.heading_max_age_s)
+        self.buf: Dict[str, Deque[Heading]] = {v: collections.deque(maxlen=maxlen)
+                                               for v in vehicles.names}
+        self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
+        self.lock = threading.Lock()
+
+    def add(self, vehicle: str, msg: Any) -> bool:
+        """Store the heading of a sensor_msgs/Imu; return False (counted) when it has none."""
+        from cvdsfm_ros.core.frames import rpy_matrix, rpy_of_matrix
+        from cvdsfm_ros.core.rotations import matrix_from_quat
+        from cvdsfm_ros.core.types import yaw_of_rotation
+        if vehicle not in self.buf:
+            return False
+        q = msg.orientation
+        quat = np.array([q.w, q.x, q.y, q.z], float)
+        cov = np.asarray(msg.orientation_covariance, float)
+        var = float(cov[8]) if cov.size == 9 else float('nan')
+        if cov.size == 9 and cov[0] == -1.0:
+            problem = ('no orientation', 'orientation_covariance[0] = -1')
+        elif not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
+            problem = ('bad quaternion', 'non-finite or zero quaternion')
+        elif not np.isfinite(var) or var <= 0.0:
+            problem = ('unknown yaw variance', f'orientation_covariance[8] = {var}')
+        else:
+            problem = None
+        if problem is not None:
+            self.rejects.refuse('heading', f'heading of {vehicle}', problem)
+            return False
+        roll, pitch, yaw = rpy_of_matrix(matrix_from_quat(quat / np.linalg.norm(quat)))
+        if not (cov[0] < 0.1 and cov[4] < 0.1):  # tilt not measured: take the body as level
+            roll = pitch = 0.0
+        R_cam = rpy_matrix(roll, pitch, yaw) @ self.mounts[vehicle]  # noqa: N806
+        h = Heading(stamp_to_ns(msg.header.stamp), yaw_of_rotation(R_cam),
+                    float(np.sqrt(var)))
+        with self.lock:
+            self.buf[vehicle].append(h)
+        return True
+
+    def nearest(self, vehicle: str, stamp_ns: int) -> Optional[Heading]:
+        """Return the heading nearest ``stamp_ns`` within heading_max_age_s, else None."""
+        with self.lock:
+            best = min(self.buf.get(vehicle, ()), key=lambda h: abs(h.stamp_ns - stamp_ns),
+                       default=None)
+        if best is None or abs(best.stamp_ns - stamp_ns) > self.max_age_s * 1e9:
+            return None
+        return best
+
+
+@dataclass(frozen=True)
 class MapPose:
     """A vehicle's latest camera pose from the mapper, reduced to what a coarse prior needs."""
 

@@ -25,7 +25,7 @@ from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_
                                      declare_config, ns_to_stamp, run_node, stamp_to_ns,
                                      vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
-from cvdsfm_ros.nodes.fixes import FixBuffer
+from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report
 from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
 from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, camera_info_problem,
@@ -49,7 +49,7 @@ class MapperNode(Node):
         from cvdsfm_ros.msg import MapperStatus
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Path
-        from sensor_msgs.msg import CameraInfo, NavSatFix, PointCloud2
+        from sensor_msgs.msg import CameraInfo, Imu, NavSatFix, PointCloud2
         self.camera_pose_pub = self.create_publisher(CameraPose, self.cfg.camera_poses_topic,
                                                      RELIABLE_QOS)
         self.pose_pubs, self.fix_pubs, self.path_pubs = {}, {}, {}
@@ -81,6 +81,7 @@ class MapperNode(Node):
         self.vehicle_of: Dict[str, str] = {}
         self.nav_gate = NavGate()
         self.intrinsics: Dict[str, Any] = {}
+        self.image_fix: Dict[str, Any] = {}  # each image's GNSS fix, for the nav gate
         self.odom = OdomBuffer()
         self.nav_no_odom = 0
         self.last_points_s = 0.0
@@ -108,6 +109,7 @@ class MapperNode(Node):
         self.rejects = RejectCounter(self.get_logger().warn)
         self.errors = ErrorLog(self.get_logger())
         self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
+        self.headings = HeadingBuffer(self.vehicles, self.rejects)
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
         for v in self.vehicles.names:
@@ -116,6 +118,9 @@ class MapperNode(Node):
             self.create_subscription(CameraInfo,
                                      vehicle_topic(v, self.vehicles.camera_info_topic),
                                      lambda m, v=v: self._on_info(v, m), SENSOR_QOS)
+            if self.vehicles.heading_topic:
+                self.create_subscription(Imu, vehicle_topic(v, self.vehicles.heading_topic),
+                                         lambda m, v=v: self.headings.add(v, m), SENSOR_QOS)
             if self.cfg.odom_topic:
                 from nav_msgs.msg import Odometry
                 self.create_subscription(Odometry, vehicle_topic(v, self.cfg.odom_topic),
@@ -157,7 +162,7 @@ class MapperNode(Node):
                     image_id=msg.image_id, vehicle=vehicle, kind=self.kinds[vehicle],
                     stamp_ns=stamp_to_ns(msg.header.stamp), intrinsics=intr,
                     width_px=int(msg.image_width), height_px=int(msg.image_height),
-                    keypoints=kp)
+                    keypoints=kp, pitch_down_deg=self.vehicles.pitch_down_deg(vehicle))
         except (ValueError, TypeError) as e:
             problem = ('malformed', str(e))
         if problem is None and msg.image_id in self.stamps:
@@ -170,9 +175,15 @@ class MapperNode(Node):
             self.vehicle_of[msg.image_id] = vehicle
             self.mapper.add_image(obs)
             self.dirty = True
+            fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
+            if fix is not None:
+                self.image_fix[msg.image_id] = fix
             if self.cfg.use_gps and msg.image_id not in self.have_prior:
                 gps, sigma = self._gps_of(vehicle, obs.stamp_ns)
-                prior = gps_prior_observation(msg.image_id, gps, sigma)
+                h = self.headings.nearest(vehicle, obs.stamp_ns)
+                prior = gps_prior_observation(msg.image_id, gps, sigma,
+                                              None if h is None else h.yaw_rad,
+                                              None if h is None else h.sigma_rad)
                 if prior is not None:
                     self.gps_fallback[msg.image_id] = (time.monotonic() +
                                                        self.cfg.prior_wait_s, prior)
@@ -295,7 +306,8 @@ class MapperNode(Node):
             msg.num_observations = int(p.num_observations)
             self.camera_pose_pub.publish(msg)
         new = self.nav_gate.take([(self.stamps[i], i, self.vehicle_of.get(i, '')) for i in ids
-                                  if self.vehicle_of.get(i) in self.pose_pubs])
+                                  if self.vehicle_of.get(i) in self.pose_pubs],
+                                 lambda i: self._agrees_with_fix(i, poses[i]))
         tfs = []
         for ns, iid, vehicle in new:
             tf = self._publish_nav(vehicle, ns, poses[iid])
@@ -306,6 +318,22 @@ class MapperNode(Node):
             self.tf_pub.publish(TFMessage(transforms=tfs))
         for vehicle in sorted({self.vehicle_of.get(i) for i in ids} & set(self.path_pubs)):
             self._publish_path(vehicle, poses)
+
+    def _agrees_with_fix(self, iid: str, p: Any) -> bool:
+        """Return False when a pose is farther from the image's GNSS fix than nav_gps_gate."""
+        if self.cfg.nav_gps_gate <= 0:
+            return True
+        fix = self.image_fix.get(iid) or self.fixes.nearest(
+            self.vehicle_of.get(iid, ''), self.stamps[iid], self.cfg.fix_max_age_s)
+        if fix is None:
+            return True
+        self.image_fix[iid] = fix
+        cov = np.reshape(ros_covariance(p.cov6), (6, 6))[:2, :2]
+        if not np.all(np.diag(cov) > 0):
+            cov = np.zeros((2, 2))
+        d = np.asarray(p.T_map_cam, float)[:2, 3] - fix.enu_m[:2]
+        s = cov + np.eye(2) * fix.sigma_h_m ** 2
+        return float(d @ np.linalg.solve(s, d)) <= self.cfg.nav_gps_gate
 
     def _body(self, vehicle: str, p: Any) -> Any:
         """Return (T_map_base, ROS 6x6 covariance list) of a camera pose."""
@@ -401,7 +429,9 @@ class MapperNode(Node):
         values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'waiting',
                                          'landmarks', 'pieces', 'global_updates', 'state')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
-                      gps_fallbacks_waiting=waiting_priors,
+                      gps_fallbacks_waiting=waiting_priors, nav_late=self.nav_gate.late,
+                      nav_held_for_fix_disagreement=self.nav_gate.held,
+                      nav_without_odometry=self.nav_no_odom,
                       rejected_by_reason=self.rejects.snapshot(),
                       last_error=self.errors.last or st.get('last_error') or 'none')
         rising = {'rejected': self.rejects.total,

@@ -2,9 +2,12 @@
 
 Contract of the mapper's outputs (README, "Pose outputs"):
 - ``<vehicle>/localization/pose`` and ``.../fix`` carry each image's *body* pose once, when the
-  image is first localized (registered or placed from its priors), stamped with the image's
-  stamp; per vehicle the stamps strictly increase: an image that is localized after a newer one
-  of its vehicle was published (a late image) is not published there (counted as ``late``).
+  image is first localized (registered or placed from its priors) with a pose that agrees with
+  the image's own GNSS fix (squared Mahalanobis distance of the horizontal difference, pose and
+  fix covariances together, at most ``nav_gps_gate``; without a fix, no check), stamped with
+  the image's stamp; per vehicle the stamps strictly increase: an image that is localized after
+  a newer one of its vehicle was published (a late image) is not published there (``late``);
+  one whose pose disagrees with its fix waits for a refinement that agrees (``held``).
 - Refinements of earlier poses go to the CameraPose topic (camera optical frame, every change)
   and to ``<vehicle>/localization/path``, republished whole.
 """
@@ -13,7 +16,7 @@ from __future__ import annotations
 
 import bisect
 import threading
-from typing import Any, Dict, List, Optional, Set, Tuple
+from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 
 import numpy as np
 
@@ -25,21 +28,29 @@ class NavGate:
         self.published: Set[str] = set()
         self.last_ns: Dict[str, int] = {}
         self.late = 0
+        self.held = 0
 
-    def take(self, items: List[Tuple[int, str, str]]) -> List[Tuple[int, str, str]]:
+    def take(self, items: List[Tuple[int, str, str]],
+             consistent: Optional[Callable[[str], bool]] = None) -> List[Tuple[int, str, str]]:
         """Return the (stamp_ns, image_id, vehicle) to publish now, in stamp order.
 
         ``items`` are images localized or refined in this update; one already published, or
-        older than its vehicle's newest published stamp, is left out (the latter counted).
+        older than its vehicle's newest published stamp, is left out (the latter counted as
+        late). One for which ``consistent(image_id)`` is False is held back (counted): a later
+        refinement may still publish it, unless a newer image of its vehicle goes first.
         """
         out = []
         for ns, iid, vehicle in sorted(items):
             if iid in self.published:
                 continue
-            self.published.add(iid)
             if ns <= self.last_ns.get(vehicle, -1):
+                self.published.add(iid)
                 self.late += 1
                 continue
+            if consistent is not None and not consistent(iid):
+                self.held += 1
+                continue
+            self.published.add(iid)
             self.last_ns[vehicle] = ns
             out.append((ns, iid, vehicle))
         return out

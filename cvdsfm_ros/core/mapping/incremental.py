@@ -62,6 +62,9 @@ class ImageObservation:
     height_px: int
     keypoints: np.ndarray
     altitude_agl_m: Optional[float] = None  # a drone's height above the ground under it
+    # The camera's pitch below the horizon on its (level) vehicle, from its mount; None: the
+    # kind's nominal pitch of the config. Sets the weak tilt prior and initial orientations.
+    pitch_down_deg: Optional[float] = None
 
 
 @dataclass
@@ -380,6 +383,8 @@ class Mapper:
         else:
             pitch, tilt = np.radians(c.ground_pitch_deg), np.radians(c.ground_tilt_sigma_deg)
             above, s_above = c.ground_camera_height_m, c.ground_z_sigma_m
+        if img.obs.pitch_down_deg is not None:
+            pitch = np.radians(float(img.obs.pitch_down_deg))
         if terrain is None:
             return pitch, tilt, float(np.asarray(p.gps_enu_m, float)[2]), _FREE_Z_SIGMA_M
         return pitch, tilt, terrain.height_m + above, float(np.hypot(s_above, terrain.sigma_m))

@@ -109,6 +109,8 @@ def _write(m, d: Path, extra: Optional[Mapping[str, Any]]) -> None:
                        'stamp_ns': int(o.stamp_ns), 'width': o.width_px, 'height': o.height_px,
                        'altitude_agl_m': None if o.altitude_agl_m is None
                        else float(o.altitude_agl_m),
+                       'pitch_down_deg': None if o.pitch_down_deg is None
+                       else float(o.pitch_down_deg),
                        'intrinsics': None if intr is None else
                        [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
                        'prior': prior_to_json(img.prior), 'state': img.state,
@@ -353,7 +355,8 @@ def _build(meta: dict, arr: _Arrays, config: Optional[MapperConfig]):
             intr = Intrinsics(im['width'], im['height'], fx, fy, cx, cy)
         o = ImageObservation(im['id'], im['vehicle'], im['kind'], im['stamp_ns'], intr,
                              im['width'], im['height'], arr[f'kp_{n}'],
-                             im.get('altitude_agl_m'))  # absent in older maps
+                             im.get('altitude_agl_m'),  # absent in older maps
+                             im.get('pitch_down_deg'))
         cam_id = m._camera_for(o)
         img = _Img(n, o, cam_id, prior_from_json(im['id'], im['prior']), im['state'],
                    im['slot'], im['n_map_matches'], im['steps_waited'])

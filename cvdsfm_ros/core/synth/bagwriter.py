@@ -1,15 +1,17 @@
 """rosbag2 output of a synthetic world (rosbags library, MCAP and sqlite3 storage).
 
 Per vehicle namespace ``/<vehicle>``: ``image`` (sensor_msgs/Image rgb8) or
-``image/compressed`` (sensor_msgs/CompressedImage, png), ``camera_info`` and ``fix``
-(sensor_msgs/NavSatFix, ENU diagonal covariance in m^2). Messages are written in stamp order as
+``image/compressed`` (sensor_msgs/CompressedImage, png), ``camera_info``, ``fix``
+(sensor_msgs/NavSatFix, ENU diagonal covariance in m^2) and ``heading`` (sensor_msgs/Imu of the
+compass: the body's orientation with yaw = heading, its variance in orientation_covariance[8],
+roll and pitch not measured; no rates or accelerations). Messages are written in stamp order as
 frames arrive; header stamps are the frames' stamps.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -23,6 +25,7 @@ IMAGE_T = 'sensor_msgs/msg/Image'
 COMPRESSED_T = 'sensor_msgs/msg/CompressedImage'
 INFO_T = 'sensor_msgs/msg/CameraInfo'
 FIX_T = 'sensor_msgs/msg/NavSatFix'
+IMU_T = 'sensor_msgs/msg/Imu'
 
 
 def camera_frame_id(vehicle: str) -> str:
@@ -71,8 +74,9 @@ class BagWriter:
 
     def write_frame(self, vehicle: str, stamp_ns: int, intrinsics: Intrinsics,
                     rgb: np.ndarray, png: bytes, lla: Tuple[float, float, float],
-                    sigma_h_m: float, sigma_v_m: float) -> None:
-        """Write a frame's image, camera info and GNSS fix at its stamp."""
+                    sigma_h_m: float, sigma_v_m: float, heading_rad: Optional[float] = None,
+                    heading_sigma_rad: Optional[float] = None) -> None:
+        """Write a frame's image, camera info, GNSS fix and compass heading at its stamp."""
         t = self.ts.types
         ns = f'/{vehicle}'
         header = self._header(stamp_ns, camera_frame_id(vehicle))
@@ -103,3 +107,16 @@ class BagWriter:
                     longitude=float(lla[1]), altitude=float(lla[2]), position_covariance=cov,
                     position_covariance_type=fix_t.COVARIANCE_TYPE_DIAGONAL_KNOWN)
         self._write(f'{ns}/fix', FIX_T, stamp_ns, fix)
+        if heading_rad is not None and heading_sigma_rad is not None:
+            half = 0.5 * float(heading_rad)
+            q = t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=float(np.sin(half)),
+                                                  w=float(np.cos(half)))
+            zero = t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)
+            unknown = np.zeros(9)
+            unknown[0] = -1.0  # sensor_msgs/Imu: this quantity is not provided
+            imu = t[IMU_T](header=self._header(stamp_ns, f'{vehicle}/base_link'), orientation=q,
+                           orientation_covariance=np.diag([1e6, 1e6, heading_sigma_rad ** 2]
+                                                          ).reshape(-1),
+                           angular_velocity=zero, angular_velocity_covariance=unknown,
+                           linear_acceleration=zero, linear_acceleration_covariance=unknown)
+            self._write(f'{ns}/heading', IMU_T, stamp_ns, imu)

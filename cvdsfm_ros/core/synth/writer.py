@@ -154,7 +154,7 @@ def generate(out_dir: Path | str, config: SynthConfig, seed: int = 0, preset: st
             for w in writers:
                 w.write_frame(s.vehicle, s.stamp_ns, s.intrinsics, rgb, png,
                               (float(lat), float(lon), float(alt)), model.sigma_h_m,
-                              model.sigma_v_m)
+                              model.sigma_v_m, float(fx.heading_rad[k]), model.heading_sigma_rad)
             rows.append(_csv_row(frame, s, gps, fx.heading_rad[k], model, shift))
     result.seconds['render'] = time.perf_counter() - t0
     _write_csv(out_dir / 'frames.csv', rows)
@@ -227,7 +227,8 @@ def _write_world_json(out_dir: Path, scene: Scene, samples: List[CameraSample], 
 def _topics(vehicle: str, compressed: bool) -> Dict[str, str]:
     """Bag topics of a vehicle."""
     image = f'/{vehicle}/image/compressed' if compressed else f'/{vehicle}/image'
-    return {'image': image, 'camera_info': f'/{vehicle}/camera_info', 'fix': f'/{vehicle}/fix'}
+    return {'image': image, 'camera_info': f'/{vehicle}/camera_info', 'fix': f'/{vehicle}/fix',
+            'heading': f'/{vehicle}/heading'}
 
 
 def load_scene(world_dir: Path | str, overrides: Optional[dict] = None) -> Scene:
