@@ -56,3 +56,13 @@ def test_body_covariance_matches_sampling():
     emp = np.cov(np.array(errs).T)
     assert np.allclose(cov_b, emp, atol=0.05 * np.abs(cov_b).max())
     assert not np.allclose(cov, emp, atol=0.05 * np.abs(cov_b).max())  # the lever arm matters
+
+
+def test_nav_covariance_inflation_reaches_the_gate_and_no_further():
+    """A pose 40 m from its fix with a 2 m sigma: scaled until d^2 = gate; an agreeing one: 1."""
+    from cvdsfm_ros.nodes.nav_output import inflation_to_gate
+    d, cov, fix = np.array([40.0, 0.0]), np.eye(2) * 4.0, np.eye(2) * 9.0
+    k = inflation_to_gate(d, cov, fix, 13.8)
+    assert k > 1.0
+    assert np.isclose(d @ np.linalg.solve(k * cov + fix, d), 13.8, rtol=1e-4)
+    assert inflation_to_gate(np.array([1.0, 1.0]), cov, fix, 13.8) == 1.0

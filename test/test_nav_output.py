@@ -34,6 +34,10 @@ def replay(tmp_path_factory):
                               features='sift+nn')
     world = _world(args)
     params = _params(world, args, out / 'params.yaml')
+    import yaml
+    doc = yaml.safe_load(params.read_text())  # an odometry source on every vehicle (REP-105)
+    doc['mapper']['ros__parameters']['odom_topic'] = 'odom'
+    params.write_text(yaml.safe_dump(doc, sort_keys=False))
     log_path = out / 'nodes.log'
     rclpy.init()
     node = rclpy.create_node('nav_consumer')
@@ -52,10 +56,22 @@ def replay(tmp_path_factory):
     except ImportError:
         have_tf = False
     no_fix = node.create_publisher(NavSatFix, '/ground0/fix', qos_profile_sensor_data)
+    from nav_msgs.msg import Odometry
+    odom = {v: node.create_publisher(Odometry, f'/{v}/odom', qos_profile_sensor_data)
+            for v in ('ground0', 'drone0')}
     with open(log_path, 'w') as log:
         launcher = Launcher(GRAPH_NODES, params, out=log)
         launcher.start()
         try:
+            deadline = time.monotonic() + 60
+            while any(p.get_subscription_count() == 0 for p in odom.values()) and \
+                    time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.1)
+            for msg in _odometry(world):  # odometry of every image instant, with a drift
+                odom[msg.child_frame_id.split('/')[0]].publish(msg)
+                end = time.monotonic() + 0.05
+                while time.monotonic() < end:
+                    rclpy.spin_once(node, timeout_sec=0.01)
             play = subprocess.Popen([sys.executable, '-m', 'cvdsfm_ros.cli', 'play',
                                      str(world / 'bag_mcap'), '--rate', '1',
                                      '--wait-for-subscribers', '20', '--start-delay', '3'],
@@ -82,6 +98,47 @@ def replay(tmp_path_factory):
     node.destroy_node()
     rclpy.try_shutdown()
     return world, got, have_tf, log_path.read_text(), launcher
+
+
+# odom -> map of the synthetic odometry: the drift a real odometry would have by then
+ODOM_IN_MAP_XYZ_M, ODOM_IN_MAP_YAW_DEG = (2.0, -1.0, 0.0), 10.0
+
+
+def _odom_in_map():
+    from cvdsfm_ros.core.frames import rpy_matrix
+    T = np.eye(4)  # noqa: N806
+    T[:3, :3] = rpy_matrix(0.0, 0.0, np.radians(ODOM_IN_MAP_YAW_DEG))
+    T[:3, 3] = ODOM_IN_MAP_XYZ_M
+    return T
+
+
+def _true_bodies(world):
+    """Return {image_id: T_map_base} of the truth, through each vehicle's camera mount."""
+    import json
+    from cvdsfm_ros.nodes.configs import VehiclesConfig
+    meta = json.loads((world / 'world.json').read_text())
+    names = list(meta['vehicles'])
+    vc = VehiclesConfig(names=tuple(names),
+                        kinds=tuple(meta['vehicles'][v]['kind'] for v in names),
+                        camera_mount_rpy_deg=tuple(x for v in names for x in
+                                                   meta['vehicles'][v]['camera_mount_rpy_deg']))
+    return {i: np.asarray(f.T_map_cam, float) @ np.linalg.inv(vc.mount(f.vehicle))
+            for i, f in _truth(world).items()}, vc
+
+
+def _odometry(world):
+    """Yield nav_msgs/Odometry of each image instant: T_odom_base = inv(odom in map) T_map_base."""
+    from nav_msgs.msg import Odometry
+    from cvdsfm_ros.nodes.pose_msgs import matrix_to_pose
+    from cvdsfm_ros.nodes.common import ns_to_stamp
+    bodies, _ = _true_bodies(world)
+    for iid, T in sorted(bodies.items(), key=lambda kv: int(kv[0].split('/')[1])):  # noqa: N806
+        v, ns = iid.split('/')
+        msg = Odometry()
+        msg.header.stamp, msg.header.frame_id = ns_to_stamp(int(ns)), f'{v}/odom'
+        msg.child_frame_id = f'{v}/base_link'
+        msg.pose.pose = matrix_to_pose(np.linalg.inv(_odom_in_map()) @ T)
+        yield msg
 
 
 def _truth(world):
@@ -124,17 +181,8 @@ def test_body_pose_of_ground_images_is_level_and_heads_right(replay):
     """Registered ground images: body orientation within 5 deg of the true body's."""
     from cvdsfm_ros.core.frames import rpy_of_matrix
     from cvdsfm_ros.core.rotations import matrix_from_quat
-    from cvdsfm_ros.nodes.configs import VehiclesConfig
     world, got, _, _, _ = replay
-    truth = _truth(world)
-    import json
-    meta = json.loads((world / 'world.json').read_text())
-    names = list(meta['vehicles'])
-    vc = VehiclesConfig(names=tuple(names),
-                        kinds=tuple(meta['vehicles'][v]['kind'] for v in names),
-                        camera_mount_rpy_deg=tuple(x for v in names for x in
-                                                   meta['vehicles'][v]['camera_mount_rpy_deg']))
-    mount = vc.mount('ground0')
+    bodies, _ = _true_bodies(world)
     registered = {m.image_id for m in got['camera'] if m.mode == m.MODE_REGISTERED}
     checked, errors, rp = 0, [], []
     for m in got['pose']['ground0']:
@@ -143,11 +191,10 @@ def test_body_pose_of_ground_images_is_level_and_heads_right(replay):
             continue
         q = m.pose.pose.orientation
         R = matrix_from_quat(np.array([q.w, q.x, q.y, q.z]))  # noqa: N806
-        T_true = np.asarray(truth[iid].T_map_cam, float) @ np.linalg.inv(mount)  # noqa: N806
+        T_true = bodies[iid]  # noqa: N806
         dR = R.T @ T_true[:3, :3]  # noqa: N806
         errors.append(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
         roll, pitch, _ = np.degrees(rpy_of_matrix(R))
-        print(iid, 'roll pitch', roll, pitch, 'err', errors[-1])
         rp.append((iid, roll, pitch))
         checked += 1
     assert checked >= 3, 'too few registered ground images on the pose topic'
@@ -166,27 +213,27 @@ def test_no_fix_messages_do_not_move_poses_and_the_graph_stops_cleanly(replay):
         t = np.asarray(truth[iid].T_map_cam, float)[:3, 3]
         p = m.pose.pose.position
         assert np.hypot(p.x - t[0], p.y - t[1]) < 10.0, iid
-    # what a navigation filter received: errors against the truth, and in how many sigmas
-    mount = {}
+    # what a navigation filter received: each pose agrees with its image's GNSS fix within the
+    # gate (a pose that did not was held back or went out with an inflated covariance)
+    fixes = {f'{f.vehicle}/{f.stamp_ns}': f for f in _truth(world).values()}
     rows = []
     for v, msgs in got['pose'].items():
         for m in msgs:
             iid = f'{v}/{m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec}'
-            cam = final[iid].pose.pose.position
-            mount.setdefault(v, np.array([0.0, 0.0, 0.0]))
-            t = np.asarray(truth[iid].T_map_cam, float)[:3, 3]
-            p = m.pose.pose.position
-            c = np.reshape(m.pose.covariance, (6, 6))[:2, :2]
-            # the body origin of the synthetic vehicles is the camera centre (no lever arm)
+            f = fixes[iid]
+            p, c = m.pose.pose.position, np.reshape(m.pose.covariance, (6, 6))[:2, :2]
+            g = np.array([p.x - f.gps_enu_m[0], p.y - f.gps_enu_m[1]])
+            sh = float(np.atleast_1d(f.gps_sigma_m)[0])
+            gate = g @ np.linalg.solve(c + np.eye(2) * sh ** 2, g)
+            assert gate <= 13.8 * 1.01, (iid, gate)
+            t = np.asarray(f.T_map_cam, float)[:3, 3]  # no lever arm on the synthetic bodies
             e = np.array([p.x - t[0], p.y - t[1]])
-            rows.append((iid, float(np.hypot(*e)), float(e @ np.linalg.solve(c, e))))
-            assert abs(cam.x - p.x) < 1e6
-    d2 = np.array([r[2] for r in rows])
+            rows.append((float(np.hypot(*e)), float(e @ np.linalg.solve(c, e))))
+    d2 = np.array([r[1] for r in rows])
     print('nav messages: horizontal error median %.2f m, max %.2f m; within 1/2/3 sigma (2-D): '
           '%.0f / %.0f / %.0f %% (Gaussian: 39 / 86 / 99 %%)'
-          % (np.median([r[1] for r in rows]), max(r[1] for r in rows),
+          % (np.median([r[0] for r in rows]), max(r[0] for r in rows),
              100 * np.mean(d2 <= 1), 100 * np.mean(d2 <= 4), 100 * np.mean(d2 <= 9)))
-    assert max(r[1] for r in rows) < 15.0, rows
     assert 'fix: no fix' in log or 'no fix' in log
     for bad in ('terminate called', 'Aborted at', 'stack trace', 'Traceback'):
         assert bad not in log, log[-3000:]
@@ -196,14 +243,49 @@ def test_no_fix_messages_do_not_move_poses_and_the_graph_stops_cleanly(replay):
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_tf_resolves_map_to_base_link(replay):
-    """The project's own TF messages: map -> ground0/base_link and the camera mount."""
-    _, got, have_tf, _, _ = replay
+def test_tf_resolves_map_to_base_link_through_odom(replay):
+    """REP-105 with an odometry source: map -> odom is the drift, map -> base_link resolves.
+
+    The project's own TF messages: map -> <vehicle>/odom from the mapper (never the camera
+    pose), odom -> base_link from the odometry, base_link -> camera_optical and earth -> map
+    static.
+    """
+    from cvdsfm_ros.core.frames import rpy_of_matrix
+    from cvdsfm_ros.core.rotations import matrix_from_quat
+    world, got, have_tf, _, _ = replay
     if not have_tf:
         pytest.skip('tf2_msgs is not installed in this environment (the build generates it)')
-    dynamic = {(t.header.frame_id, t.child_frame_id) for m in got['tf'] for t in m.transforms}
     static = {(t.header.frame_id, t.child_frame_id) for m in got['tf_static']
               for t in m.transforms}
-    assert ('map', 'ground0/base_link') in dynamic, dynamic
     assert ('ground0/base_link', 'ground0/camera_optical') in static, static
     assert ('earth', 'map') in static
+    map_odom = [t for m in got['tf'] for t in m.transforms
+                if (t.header.frame_id, t.child_frame_id) == ('map', 'ground0/odom')]
+    assert map_odom, {(t.header.frame_id, t.child_frame_id) for m in got['tf']
+                      for t in m.transforms}
+    assert not [t for m in got['tf'] for t in m.transforms if 'camera' in t.child_frame_id]
+    published = {}
+    for m in got['pose']['ground0']:
+        published[m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec] = m.pose.pose
+    odometry = {}
+    for m in _odometry(world):
+        ns = m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec
+        odometry[f'{m.child_frame_id.split("/")[0]}/{ns}'] = m
+
+    def matrix(translation, q):
+        T = np.eye(4)  # noqa: N806
+        T[:3, :3] = matrix_from_quat(np.array([q.w, q.x, q.y, q.z]))
+        T[:3, 3] = [translation.x, translation.y, translation.z]
+        return T
+
+    for t in map_odom:
+        ns = t.header.stamp.sec * 10 ** 9 + t.header.stamp.nanosec
+        T = matrix(t.transform.translation, t.transform.rotation)  # noqa: N806
+        o = odometry[f'ground0/{ns}'].pose.pose
+        # map -> odom -> base_link, resolved through the chain, is the published body pose
+        T_mb = T @ matrix(o.position, o.orientation)  # noqa: N806
+        pose = published[ns]
+        np.testing.assert_allclose(T_mb, matrix(pose.position, pose.orientation), atol=1e-6)
+        # and map -> odom turns by the odometry's drift (its translation carries the pose's
+        # own error times the lever arm to the odometry origin)
+        assert abs(np.degrees(rpy_of_matrix(T[:3, :3])[2]) - ODOM_IN_MAP_YAW_DEG) < 10.0

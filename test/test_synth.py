@@ -206,8 +206,8 @@ def test_bags_hold_the_folder(world):
         assert times == sorted(times)
         assert [k for k, _ in images] == [(r['vehicle'], r['stamp_ns']) for r in rows]
         assert len(headings) == len(rows)
-        for (key, img), (_, info), (_, fix), (_, imu), r in zip(images, infos, fixes, headings,
-                                                                  rows):
+        for (key, img), (_, info), (_, fix), (_, imu), r in zip(images, infos, fixes,
+                                                                headings, rows):
             q = imu.orientation  # a yaw-only body orientation: the compass heading
             assert abs(gnss.wrap_angle(2 * np.arctan2(q.z, q.w) - r['heading_rad'])) < 1e-6
             assert np.isclose(np.sqrt(imu.orientation_covariance[8]), r['heading_sigma_rad'])

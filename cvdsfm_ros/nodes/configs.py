@@ -206,10 +206,14 @@ class MapperNodeConfig:
     odom_topic: str = _f('', 'nav_msgs/Odometry under each namespace (e.g. odom): when set, TF '
                          'gets map -> <odometry frame> (REP-105) instead of map -> base_frame',
                          read_only=True)
-    nav_gps_gate: float = _f(13.8, 'a pose goes to the nav topics only when its squared '
-                             'Mahalanobis distance to the image\'s GNSS fix (2-D, both '
-                             'covariances) is at most this (13.8: 99.9%; 0: no check)',
-                             min=0.0, max=1.0e6)
+    nav_gps_gate: float = _f(13.8, 'largest squared Mahalanobis distance (2-D, both '
+                             'covariances) between a nav pose and the image\'s GNSS fix '
+                             '(13.8: 99.9%; 0: no check)', min=0.0, max=1.0e6)
+    nav_hold_s: float = _f(0.0, 'a pose that disagrees with its fix waits this long for a '
+                           'refinement that agrees, then is published with its covariance '
+                           'scaled up to the gate (0: at once; waiting trades measurements, '
+                           'which a newer image may overtake, for accuracy)',
+                           min=0.0, max=600.0)
     odom_max_gap_s: float = _f(0.1, 'largest time between an image and the odometry used for '
                                'its map -> odom', min=0.0, max=10.0)
     earth_frame: str = _f('earth', 'frame id of the ECEF frame for the static datum TF')

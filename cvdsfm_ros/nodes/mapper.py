@@ -22,7 +22,8 @@ from rclpy.node import Node
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import attach_gps, gps_prior_observation
 from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_QOS,
-                                     declare_config, ns_to_stamp, run_node, stamp_to_ns,
+                                     declare_config, image_id, ns_to_stamp, run_node,
+                                     stamp_to_ns,
                                      vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
@@ -30,7 +31,8 @@ from cvdsfm_ros.nodes.health import Diagnostics, Report
 from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
 from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, camera_info_problem,
                                      features_problem)
-from cvdsfm_ros.nodes.nav_output import NavGate, OdomBuffer, odometry_matrix, transform_msg
+from cvdsfm_ros.nodes.nav_output import (NavGate, OdomBuffer, inflation_to_gate, odometry_matrix,
+                                         transform_msg)
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
                                         ros_covariance, static_datum_transform)
 
@@ -84,6 +86,7 @@ class MapperNode(Node):
         self.image_fix: Dict[str, Any] = {}  # each image's GNSS fix, for the nav gate
         self.odom = OdomBuffer()
         self.nav_no_odom = 0
+        self.nav_inflated = 0
         self.last_points_s = 0.0
         self.dirty = False
         self.mapper = None
@@ -125,7 +128,11 @@ class MapperNode(Node):
                 from nav_msgs.msg import Odometry
                 self.create_subscription(Odometry, vehicle_topic(v, self.cfg.odom_topic),
                                          lambda m, v=v: self._on_odom(v, m), SENSOR_QOS)
-        self.create_timer(0.2, self._step)
+        # Mapping steps run on a thread of their own: the executor keeps taking messages,
+        # service and parameter requests while an update runs.
+        self._stop_steps = threading.Event()
+        self._step_thread = threading.Thread(target=self._step_loop, name='mapper_steps',
+                                             daemon=True)
         self.create_timer(1.0, self._publish_status)
         self.diagnostics = Diagnostics(self, 1.0, self._health)
         self.gps_fallback.update(restored.get('gps_fallback', {}))
@@ -141,6 +148,7 @@ class MapperNode(Node):
             self._republish_timer = self.create_timer(0.2, self._republish_loaded)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
             self.create_timer(self.cfg.save_period_s, self.save)
+        self._step_thread.start()
         self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, datum '
                                f'{self.datum.lat_deg:.6f}, {self.datum.lon_deg:.6f}')
 
@@ -245,6 +253,14 @@ class MapperNode(Node):
             self.dirty = True
 
     # --- optimization and outputs ---------------------------------------------------------
+    def _step_loop(self, period_s: float = 0.2) -> None:
+        """Run :meth:`_step` every ``period_s`` until the node closes."""
+        while not self._stop_steps.wait(period_s):
+            try:
+                self._step()
+            except Exception as e:  # noqa: BLE001 - the step thread must not die
+                self.errors.record(e, 'mapper step loop')
+
     def _step(self) -> None:
         if self.mapper is None:
             return
@@ -307,9 +323,12 @@ class MapperNode(Node):
             self.camera_pose_pub.publish(msg)
         new = self.nav_gate.take([(self.stamps[i], i, self.vehicle_of.get(i, '')) for i in ids
                                   if self.vehicle_of.get(i) in self.pose_pubs],
-                                 lambda i: self._agrees_with_fix(i, poses[i]))
+                                 lambda i: i in poses and self._fix_inflation(i, poses[i]) == 1.0,
+                                 time.monotonic(), self.cfg.nav_hold_s)
         tfs = []
         for ns, iid, vehicle in new:
+            if iid not in poses:
+                continue
             tf = self._publish_nav(vehicle, ns, poses[iid])
             if tf is not None:
                 tfs.append(tf)
@@ -319,21 +338,24 @@ class MapperNode(Node):
         for vehicle in sorted({self.vehicle_of.get(i) for i in ids} & set(self.path_pubs)):
             self._publish_path(vehicle, poses)
 
-    def _agrees_with_fix(self, iid: str, p: Any) -> bool:
-        """Return False when a pose is farther from the image's GNSS fix than nav_gps_gate."""
+    def _fix_inflation(self, iid: str, p: Any) -> float:
+        """Return the factor (>= 1) the pose covariance needs to agree with the image's fix.
+
+        The squared Mahalanobis distance of the horizontal difference between pose and GNSS
+        fix, both covariances together, must be at most nav_gps_gate; when it is not, the pose
+        covariance is scaled up until it is (without a fix or a known covariance: 1).
+        """
         if self.cfg.nav_gps_gate <= 0:
-            return True
+            return 1.0
         fix = self.image_fix.get(iid) or self.fixes.nearest(
             self.vehicle_of.get(iid, ''), self.stamps[iid], self.cfg.fix_max_age_s)
-        if fix is None:
-            return True
-        self.image_fix[iid] = fix
         cov = np.reshape(ros_covariance(p.cov6), (6, 6))[:2, :2]
-        if not np.all(np.diag(cov) > 0):
-            cov = np.zeros((2, 2))
+        if fix is None or not np.all(np.diag(cov) > 0):
+            return 1.0
+        self.image_fix[iid] = fix
         d = np.asarray(p.T_map_cam, float)[:2, 3] - fix.enu_m[:2]
-        s = cov + np.eye(2) * fix.sigma_h_m ** 2
-        return float(d @ np.linalg.solve(s, d)) <= self.cfg.nav_gps_gate
+        fix_cov = np.eye(2) * fix.sigma_h_m ** 2
+        return inflation_to_gate(d, cov, fix_cov, self.cfg.nav_gps_gate)
 
     def _body(self, vehicle: str, p: Any) -> Any:
         """Return (T_map_base, ROS 6x6 covariance list) of a camera pose."""
@@ -349,6 +371,10 @@ class MapperNode(Node):
         from geometry_msgs.msg import PoseWithCovarianceStamped
         stamp = ns_to_stamp(stamp_ns)
         T, cov = self._body(vehicle, p)  # noqa: N806
+        k = self._fix_inflation(image_id(vehicle, stamp_ns), p)
+        if k > 1.0:
+            self.nav_inflated += 1
+            cov = [float(v) * k for v in cov]
         out = PoseWithCovarianceStamped()
         out.header.stamp, out.header.frame_id = stamp, self.datum.map_frame
         out.pose.pose = matrix_to_pose(T)
@@ -430,7 +456,7 @@ class MapperNode(Node):
                                          'landmarks', 'pieces', 'global_updates', 'state')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
                       gps_fallbacks_waiting=waiting_priors, nav_late=self.nav_gate.late,
-                      nav_held_for_fix_disagreement=self.nav_gate.held,
+                      nav_covariance_inflated=self.nav_inflated,
                       nav_without_odometry=self.nav_no_odom,
                       rejected_by_reason=self.rejects.snapshot(),
                       last_error=self.errors.last or st.get('last_error') or 'none')
@@ -465,7 +491,9 @@ class MapperNode(Node):
                                f'{time.monotonic() - t0:.2f} s)')
 
     def close(self) -> None:
-        """Save on shutdown when a save_dir is configured (if the map changed)."""
+        """Stop the mapping steps (the one running finishes), then save if configured."""
+        self._stop_steps.set()
+        self._step_thread.join(60.0)
         self.save()
 
     def _node_state(self) -> Dict[str, Any]:

@@ -2,12 +2,15 @@
 
 Contract of the mapper's outputs (README, "Pose outputs"):
 - ``<vehicle>/localization/pose`` and ``.../fix`` carry each image's *body* pose once, when the
-  image is first localized (registered or placed from its priors) with a pose that agrees with
-  the image's own GNSS fix (squared Mahalanobis distance of the horizontal difference, pose and
-  fix covariances together, at most ``nav_gps_gate``; without a fix, no check), stamped with
-  the image's stamp; per vehicle the stamps strictly increase: an image that is localized after
-  a newer one of its vehicle was published (a late image) is not published there (``late``);
-  one whose pose disagrees with its fix waits for a refinement that agrees (``held``).
+  image is first localized (registered or placed from its priors), stamped with the image's
+  stamp; per vehicle the stamps strictly increase: an image that is localized after a newer one
+  of its vehicle was published (a late image) is not published there (counted as ``late``).
+- A pose must agree with the image's own GNSS fix: squared Mahalanobis distance of the
+  horizontal difference (both covariances together) at most ``nav_gps_gate``. A first pose of
+  a young map can be tens of metres off (its scale still settling) with a covariance that does
+  not know it; such a pose goes out with its covariance scaled up until it agrees (counted as
+  ``inflated``), or, with ``nav_hold_s`` > 0, first waits that long for a refinement that
+  agrees (an image a newer one overtakes meanwhile is not published).
 - Refinements of earlier poses go to the CameraPose topic (camera optical frame, every change)
   and to ``<vehicle>/localization/path``, republished whole.
 """
@@ -28,28 +31,37 @@ class NavGate:
         self.published: Set[str] = set()
         self.last_ns: Dict[str, int] = {}
         self.late = 0
-        self.held = 0
+        self.holding: Dict[str, Tuple[Tuple[int, str, str], float]] = {}
+        self.released = 0  # held until hold_s, then published (with an inflated covariance)
 
     def take(self, items: List[Tuple[int, str, str]],
-             consistent: Optional[Callable[[str], bool]] = None) -> List[Tuple[int, str, str]]:
+             consistent: Optional[Callable[[str], bool]] = None,
+             now_s: float = 0.0, hold_s: float = 0.0) -> List[Tuple[int, str, str]]:
         """Return the (stamp_ns, image_id, vehicle) to publish now, in stamp order.
 
-        ``items`` are images localized or refined in this update; one already published, or
-        older than its vehicle's newest published stamp, is left out (the latter counted as
-        late). One for which ``consistent(image_id)`` is False is held back (counted): a later
-        refinement may still publish it, unless a newer image of its vehicle goes first.
+        ``items`` are images localized or refined in this update (images held earlier are
+        considered again by themselves); one already published, or older than its vehicle's
+        newest published stamp, is left out (the latter counted as late). One for which
+        ``consistent(image_id)`` is False is held back for up to ``hold_s`` from when it was
+        first seen, waiting for a refinement that agrees; after that it goes out anyway.
         """
+        todo = {iid: (ns, iid, vehicle) for ns, iid, vehicle in items}
+        todo.update({iid: item for iid, (item, _) in self.holding.items() if iid not in todo})
         out = []
-        for ns, iid, vehicle in sorted(items):
+        for ns, iid, vehicle in sorted(todo.values()):
             if iid in self.published:
                 continue
             if ns <= self.last_ns.get(vehicle, -1):
                 self.published.add(iid)
+                self.holding.pop(iid, None)
                 self.late += 1
                 continue
             if consistent is not None and not consistent(iid):
-                self.held += 1
-                continue
+                first = self.holding.setdefault(iid, ((ns, iid, vehicle), now_s))[1]
+                if now_s - first < hold_s:
+                    continue
+                self.released += 1
+            self.holding.pop(iid, None)
             self.published.add(iid)
             self.last_ns[vehicle] = ns
             out.append((ns, iid, vehicle))
@@ -120,3 +132,23 @@ def transform_msg(T: np.ndarray, stamp: Any, parent: str, child: str) -> Any:  #
     tf.transform.translation.z = pose.position.z
     tf.transform.rotation = pose.orientation
     return tf
+
+
+def inflation_to_gate(d: np.ndarray, cov: np.ndarray, fix_cov: np.ndarray,
+                      gate: float) -> float:
+    """Return the smallest k >= 1 with ``d^T (k cov + fix_cov)^-1 d <= gate`` (at most 1e6).
+
+    The distance falls as k grows, so a bisection on log k finds it.
+    """
+    def d2(k: float) -> float:
+        return float(d @ np.linalg.solve(k * cov + fix_cov, d))
+
+    if d2(1.0) <= gate:
+        return 1.0
+    lo, hi = 0.0, 6.0 * np.log(10.0)
+    if d2(float(np.exp(hi))) > gate:
+        return float(np.exp(hi))
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if d2(float(np.exp(mid))) > gate else (lo, mid)
+    return float(np.exp(hi))
