@@ -9,6 +9,7 @@ generated from them.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from pathlib import Path
 from typing import Any, Dict, Iterable, Mapping, Type, TypeVar
@@ -65,9 +66,11 @@ def validate_value(cls: type, name: str, value: Any) -> Any:
                 raise TypeError('expected an integer')
             value = int(value)
         elif t is float:
-            if isinstance(value, bool):
+            if isinstance(value, (bool, str)):
                 raise TypeError('expected a number')
-            value = float(value)
+            value = float(value)  # an integer is taken as a float
+            if not math.isfinite(value):
+                raise ValueError('not a finite number')
         elif t is str:
             if not isinstance(value, str):
                 raise TypeError('expected a string')

@@ -54,6 +54,10 @@ _ROS_ARRAY_TYPES = {
 }
 
 
+_FAR = 1.0e300  # the far end of a float range open on that side
+_FAR_INT = 2 ** 62
+
+
 def descriptor_for(cls: type, f: dataclasses.Field) -> ParameterDescriptor:
     """Build the ROS parameter descriptor of one config field from its type and metadata."""
     t = field_type(cls, f)
@@ -66,12 +70,18 @@ def descriptor_for(cls: type, f: dataclasses.Field) -> ParameterDescriptor:
                                description=meta.get('help', ''),
                                read_only=bool(meta.get('read_only', False)))
     lo, hi = meta.get('min'), meta.get('max')
-    if lo is not None and hi is not None:
+    if lo is not None or hi is not None:  # a half-open range gets the type's far end
         if t is float:
             desc.floating_point_range = [FloatingPointRange(
-                from_value=float(lo), to_value=float(hi), step=0.0)]
+                from_value=float(-_FAR if lo is None else lo),
+                to_value=float(_FAR if hi is None else hi), step=0.0)]
         elif t is int:
-            desc.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+            desc.integer_range = [IntegerRange(from_value=int(-_FAR_INT if lo is None else lo),
+                                               to_value=int(_FAR_INT if hi is None else hi),
+                                               step=1)]
+    if t is float:
+        # an integer literal (``-p x:=5``) is a valid float value: the type is checked here
+        desc.dynamic_typing = True
     if meta.get('choices'):
         desc.additional_constraints = 'one of: ' + ', '.join(map(str, meta['choices']))
     return desc

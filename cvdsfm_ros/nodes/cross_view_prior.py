@@ -16,6 +16,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 from rclpy.node import Node
 
+from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
 from cvdsfm_ros.core.types import Intrinsics
@@ -85,6 +86,8 @@ class CrossViewPriorNode(Node):
             from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
             dem = DemRaster(self.cfg.dem_path, self.frame) if self.cfg.dem_path else None
             self.terrain = TerrainModel(self.cfg.ground_height_m, 0.0, dem)
+        except ConfigError:  # a bad parameter value: the node refuses to start
+            raise
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
             self.estimators = {}
             self.get_logger().error(f'cross-view estimation unavailable ({e}): '

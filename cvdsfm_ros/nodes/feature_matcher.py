@@ -16,6 +16,7 @@ from typing import Any, Deque, Dict, List, Optional
 import numpy as np
 from rclpy.node import Node
 
+from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, image_id,
                                      run_node, stamp_to_ns, vehicle_topic)
@@ -102,6 +103,8 @@ class FeatureMatcher(Node):
             self.feature_cfg = declare_config(self, FeatureConfig, 'features.')
             self.pair_cfg = declare_config(self, PairConfig, 'pairs.')
             self.pipeline = get_pipeline(self.cfg.preset, self.feature_cfg)
+        except ConfigError:  # a bad parameter value: the node refuses to start
+            raise
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
             self.pipeline = None
             self.get_logger().error(f'feature front end unavailable ({e}): publishing nothing')

@@ -19,6 +19,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 from rclpy.node import Node
 
+from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import attach_gps, gps_prior_observation
 from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_QOS,
@@ -96,6 +97,8 @@ class MapperNode(Node):
             self.mapper_cfg = declare_config(self, MapperConfig, 'mapping.')
             if not self.cfg.load_dir:
                 self.mapper = Mapper(self.mapper_cfg)
+        except ConfigError:  # a bad parameter value: the node refuses to start
+            raise
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
             self.mapper = None
             self.get_logger().error(f'mapping core unavailable ({e}): publishing nothing')
