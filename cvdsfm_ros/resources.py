@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import Optional
 
 PACKAGE = 'cvdsfm_ros'
 
@@ -40,6 +41,47 @@ def config_file(name: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f'{PACKAGE} has no config file {name} (looked in {path.parent})')
     return path
+
+
+DEFAULT_MAX_MESSAGE_BYTES = 16 * 1024 * 1024  # config/fastdds.xml's maxMessageSize
+
+
+def fastdds_profile(env: dict | None = None) -> Optional[Path]:
+    """Return the Fast DDS profile in use: FASTRTPS_DEFAULT_PROFILES_FILE, else the package's."""
+    chosen = (os.environ if env is None else env).get('FASTRTPS_DEFAULT_PROFILES_FILE')
+    if chosen:
+        return Path(chosen)
+    try:
+        return config_file('fastdds.xml')
+    except FileNotFoundError:
+        return None
+
+
+def max_message_bytes(profile: str | os.PathLike | None = None,
+                      env: dict | None = None) -> int:
+    """Return the largest message (serialized bytes) the Fast DDS transports carry.
+
+    Reads every ``maxMessageSize`` of ``profile`` (default: :func:`fastdds_profile`) and
+    returns the largest (a message above all of them cannot go out); falls back to
+    :data:`DEFAULT_MAX_MESSAGE_BYTES` when the file is missing, unreadable or names none.
+    """
+    import xml.etree.ElementTree as ET  # noqa: N817
+    path = Path(profile) if profile is not None else fastdds_profile(env)
+    if path is None:
+        return DEFAULT_MAX_MESSAGE_BYTES
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError):
+        return DEFAULT_MAX_MESSAGE_BYTES
+    sizes = []
+    for el in root.iter():
+        if isinstance(el.tag, str) and el.tag.rsplit('}', 1)[-1] == 'maxMessageSize':
+            try:
+                sizes.append(int((el.text or '').strip()))
+            except ValueError:
+                continue
+    sizes = [s for s in sizes if s > 0]
+    return max(sizes) if sizes else DEFAULT_MAX_MESSAGE_BYTES
 
 
 def ros_environment(env: dict | None = None) -> dict:

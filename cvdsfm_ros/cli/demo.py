@@ -106,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     with open(log_path, 'w') as log:
         launcher = Launcher(GRAPH_NODES, params, out=log)
         launcher.start()
-        recorder = subprocess.Popen(_cli('record', str(recording), '--topics', *RECORDED),
+        topics = RECORDED + [f'/{v}/localization/pose' for v in _vehicles(world)]
+        recorder = subprocess.Popen(_cli('record', str(recording), '--topics', *topics),
                                     env=env, stdout=log, stderr=subprocess.STDOUT)
         try:
             print('[demo] replaying the world bag in real time', flush=True)
@@ -152,13 +153,33 @@ def _report(world: Path, recording: Path, out: Path, seconds: float) -> int:
     except (PosesError, OSError) as e:
         raise CliError(f'no poses were recorded ({e}); see {out / "nodes.log"}') from None
     dataset = load_dataset(world)
+    nav = _nav_counts(recording)
     report = evaluate(estimates, dataset)
     (out / 'report.md').write_text(report.to_markdown())
     (out / 'report.json').write_text(report.to_json())
     plot = plot_top_view(report, dataset, out / 'demo_top_view.png',
                          title='cvdsfm demo: estimates vs ground truth')
     print(report.to_markdown(), end='')
-    print(f'[demo] {len(estimates)} poses from {len(dataset.frames)} images in {seconds:.0f} s')
+    localized = len({e.name for e in estimates})
+    print(f'[demo] {len(estimates)} camera poses (with refinements) of {localized} of '
+          f'{len(dataset.frames)} images in {seconds:.0f} s; pose topics: {nav[0]} messages '
+          f'({nav[1]} stamps) for {localized} localized images')
     print(f'[demo] outputs: {out / "report.md"}, {out / "report.json"}, {plot}, {recording}, '
           f'{out / "map"}')
     return 0
+
+
+def _nav_counts(recording: Path) -> tuple:
+    """Return (messages, distinct stamps) on the vehicles' pose topics of the recording."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    n, stamps = 0, set()
+    with open(recording, 'rb') as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if not channel.topic.endswith('/localization/pose'):
+                continue
+            msg = deserialize_message(message.data, PoseWithCovarianceStamped)
+            n += 1
+            stamps.add((channel.topic, msg.header.stamp.sec, msg.header.stamp.nanosec))
+    return n, len(stamps)

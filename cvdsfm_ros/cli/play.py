@@ -58,6 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='wait up to S seconds until every topic has a subscriber')
     parser.add_argument('--start-delay', type=float, default=0.0, metavar='S',
                         help='wait S seconds after creating the publishers')
+    parser.add_argument('--max-message-bytes', type=int, default=0, metavar='N',
+                        help='refuse (skip and count) messages whose serialized size exceeds N '
+                        'bytes (default 0: the largest maxMessageSize of the Fast DDS profile '
+                        'in use, else 16 MiB)')
     parser.add_argument('--quiet', action='store_true', help='no progress line')
 
 
@@ -81,6 +85,7 @@ def parameter_overrides(args: argparse.Namespace) -> List['object']:
         Parameter('exit_when_done', t.BOOL, True),
         Parameter('shift_stamps_per_loop', t.BOOL, bool(args.shift_stamps_per_loop)),
         Parameter('loop_gap_s', t.DOUBLE, float(args.loop_gap)),
+        Parameter('max_message_bytes', t.INTEGER, int(args.max_message_bytes)),
     ]
     for name in ('topics', 'exclude', 'remap'):
         values = list(getattr(args, name))
@@ -90,12 +95,18 @@ def parameter_overrides(args: argparse.Namespace) -> List['object']:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Replay the bag in-process with the bag_player node; 0 when every message went out."""
+    """Replay the bag in-process with the bag_player node; 0 when the playback completed.
+
+    Messages above the transport limit are refused, one warning per topic and their count at
+    the end, without changing the status.
+    """
     from cvdsfm_ros.core.bag import BagError, parse_remaps
     from cvdsfm_ros.core.config import ConfigError
 
     if args.shift_stamps_per_loop and not args.loop:
         raise CliError('--shift-stamps-per-loop needs --loop')
+    if args.max_message_bytes < 0:
+        raise CliError('--max-message-bytes must be >= 0 (0: the Fast DDS profile\'s limit)')
     try:
         parse_remaps(args.remap)  # fail on syntax before starting any middleware
     except BagError as e:

@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, TypeVar
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, TypeVar
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -33,6 +33,7 @@ from cvdsfm_ros.core.bag import (BagError, BagMessage, BagReader, PlaybackStats,
 from cvdsfm_ros.core.config import cfg_field, ConfigError
 from cvdsfm_ros.nodes.common import declare_config
 from cvdsfm_ros.nodes.configs import BagPlayerNodeConfig
+from cvdsfm_ros.resources import max_message_bytes
 
 C = TypeVar('C')
 
@@ -59,6 +60,9 @@ class BagPlayerOptions:
                                      'previous pass on every pass')
     loop_gap_s: float = _f(1.0, 'with shift_stamps_per_loop: bag time between two passes',
                            min=0.001, max=3600.0)
+    max_message_bytes: int = _f(0, 'refuse (skip, count) messages above this serialized size; '
+                                '0: the largest maxMessageSize of the Fast DDS profile in use',
+                                min=0)
 
 
 NS_PER_S = 1_000_000_000
@@ -92,6 +96,43 @@ def leads_with_header(msg_class: Any) -> bool:
     fields = iter(msg_class.get_fields_and_field_types().items())
     first = next(fields, None)
     return first is not None and first[1] == 'std_msgs/Header'
+
+
+class SizeGate:
+    """Refuses messages above the transport limit (DDS would drop them without a word).
+
+    Counts the refused messages per topic and warns once per topic, naming size and limit.
+    """
+
+    def __init__(self, limit_bytes: int, warn: Callable[[str], None]) -> None:
+        self.limit = int(limit_bytes)
+        self.warn = warn
+        self.refused: Dict[str, int] = {}
+
+    def allows(self, topic: str, size: int) -> bool:
+        """Whether a ``size``-byte message on ``topic`` may go out (counts it when not)."""
+        if size <= self.limit:
+            return True
+        n = self.refused.get(topic, 0)
+        self.refused[topic] = n + 1
+        if n == 0:
+            self.warn(f'{topic}: refusing a {size}-byte message, above the {self.limit}-byte '
+                      'transport limit (maxMessageSize of the Fast DDS profile, or '
+                      'max_message_bytes); later ones on this topic are only counted')
+        return False
+
+    @property
+    def total(self) -> int:
+        """Return the number of messages refused so far."""
+        return sum(self.refused.values())
+
+    def summary(self) -> str:
+        """One line: how many were refused, per topic (empty when none)."""
+        if not self.refused:
+            return ''
+        per = ', '.join(f'{t}: {n}' for t, n in sorted(self.refused.items()))
+        return (f'refused {self.total} messages above the {self.limit}-byte transport limit '
+                f'({per})')
 
 
 class LoopShiftingReader:
@@ -182,6 +223,8 @@ class BagPlayer(Node):
         self.stats = PlaybackStats()
         self._stop = threading.Event()
         self._last_progress = ''
+        self.size_gate = SizeGate(opt.max_message_bytes or max_message_bytes(),
+                                  self.get_logger().warning)
         self.reader = BagReader(cfg.bag_path)
         accept = make_topic_filter(cfg.topics, cfg.exclude)
         remap = parse_remaps(cfg.remap)
@@ -244,14 +287,16 @@ class BagPlayer(Node):
             self.done.set()
             return
         self.get_logger().info(
-            f'playing {len(playable)} topics of {cfg.bag_path} at rate {cfg.rate}')
+            f'playing {len(playable)} topics of {cfg.bag_path} at rate {cfg.rate} (messages '
+            f'above {self.size_gate.limit} bytes are refused)')
         self._thread = threading.Thread(target=self._run, name='bag_playback', daemon=True)
         self._thread.start()
 
     # PlaybackSink ------------------------------------------------------------------------
     def publish(self, topic: str, msgtype: str, data: bytes) -> None:
-        """Publish one raw CDR buffer."""
-        self._bag_pubs[topic].publish(data)
+        """Publish one raw CDR buffer (one above the transport limit is refused)."""
+        if self.size_gate.allows(topic, len(data)):
+            self._bag_pubs[topic].publish(data)
 
     def clock(self, stamp_ns: int) -> None:
         """Publish the bag time on /clock."""
@@ -301,6 +346,8 @@ class BagPlayer(Node):
             self.get_logger().error(f'playback failed: {type(e).__name__}: {e}')
         finally:
             self.reader.close()
+            if self.size_gate.total:
+                self.get_logger().warning(self.size_gate.summary())
             self.done.set()
 
     def close(self) -> None:
