@@ -1,7 +1,11 @@
 """Test set-up: DDS traffic stays on this host, each run gets its own domain id."""
 
+import contextlib
 import os
 import random
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -32,3 +36,28 @@ def child_env(**extra: str) -> dict:
     env['PYTHONPATH'] = os.pathsep.join([str(REPO)] + paths)
     env.update(extra)
     return env
+
+
+@contextlib.contextmanager
+def running_node(module: str, *ros_args: str):
+    """Run a node in a subprocess and rclpy here; stop it with SIGINT at the end.
+
+    The dict yielded has the process ('proc'), then its log ('out') and exit status ('rc').
+    """
+    import rclpy
+    proc = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *ros_args], cwd=REPO,
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    rclpy.init()
+    log = {'proc': proc}
+    try:
+        yield log
+    finally:
+        rclpy.try_shutdown()
+        proc.send_signal(signal.SIGINT)
+        try:
+            log['out'] = proc.communicate(timeout=30)[0]
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            log['out'] = proc.communicate()[0]
+        log['rc'] = proc.returncode

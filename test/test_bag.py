@@ -22,7 +22,7 @@ from cvdsfm_ros.core.bag import (BagError, BagReader, BagWriter, PlayConfig, Pla
                                  play)
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = os.getpid() % 200 + 20
+DOMAIN_ID = int(os.environ.get('ROS_DOMAIN_ID') or os.getpid() % 200 + 20)  # conftest's
 T0_NS = 1_700_000_000_000_000_000
 PERIOD_NS = 50_000_000  # 20 Hz in bag time
 CLI = 'import sys; from cvdsfm_ros.cli import main; sys.exit(main(sys.argv[1:]))'
@@ -332,6 +332,59 @@ def test_cli_shift_stamps_needs_loop(tmp_path: Path) -> None:
                               '--loop-gap', '0.5'])
     params = {p.name: p.value for p in play_cli.parameter_overrides(args)}
     assert params['shift_stamps_per_loop'] is True and params['loop_gap_s'] == 0.5
+    assert params['max_message_bytes'] == 0  # 0: the Fast DDS profile's limit
+    args = parser.parse_args([str(tmp_path), '--max-message-bytes', '1000'])
+    assert {p.name: p.value for p in play_cli.parameter_overrides(args)}[
+        'max_message_bytes'] == 1000
+    with pytest.raises(CliError, match='max-message-bytes'):
+        play_cli.run(parser.parse_args([str(tmp_path), '--max-message-bytes', '-1']))
+
+
+PROFILE = ('<?xml version="1.0" encoding="UTF-8"?>\n'
+           '<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"><profiles>'
+           '<transport_descriptors>{}</transport_descriptors></profiles></dds>\n')
+
+
+def test_max_message_bytes_from_the_profile(tmp_path: Path) -> None:
+    """The limit is the profile's largest maxMessageSize; 16 MiB where it cannot be read."""
+    from cvdsfm_ros.resources import DEFAULT_MAX_MESSAGE_BYTES, max_message_bytes
+    assert DEFAULT_MAX_MESSAGE_BYTES == 16 * 1024 * 1024
+    assert max_message_bytes(REPO / 'config' / 'fastdds.xml') == 16 * 1024 * 1024
+    two = tmp_path / 'two.xml'
+    two.write_text(PROFILE.format(
+        '<transport_descriptor><maxMessageSize>65500</maxMessageSize></transport_descriptor>'
+        '<transport_descriptor><maxMessageSize> 33554432 </maxMessageSize>'
+        '</transport_descriptor>'))
+    assert max_message_bytes(two) == 33554432
+    assert max_message_bytes(env={'FASTRTPS_DEFAULT_PROFILES_FILE': str(two)}) == 33554432
+    plain = tmp_path / 'plain.xml'  # no namespace
+    plain.write_text('<dds><maxMessageSize>1000</maxMessageSize></dds>')
+    assert max_message_bytes(plain) == 1000
+    none = tmp_path / 'none.xml'
+    none.write_text(PROFILE.format('<transport_descriptor><type>SHM</type>'
+                                   '</transport_descriptor>'))
+    garbled = tmp_path / 'garbled.xml'
+    garbled.write_text('<dds><maxMessageSize>16')
+    for path in (none, garbled, tmp_path / 'missing.xml'):
+        assert max_message_bytes(path) == DEFAULT_MAX_MESSAGE_BYTES, path
+    # unset: the package's own profile
+    assert max_message_bytes(env={}) == 16 * 1024 * 1024
+
+
+def test_size_gate_refuses_above_the_limit_and_warns_once_per_topic() -> None:
+    """Up to the limit a message goes out; above it it is counted, one warning per topic."""
+    from cvdsfm_ros.nodes.bag_player import SizeGate
+    warnings: List[str] = []
+    gate = SizeGate(100, warnings.append)
+    assert gate.allows('/a', 100) and gate.allows('/a', 0)
+    assert not gate.allows('/a', 101) and not gate.allows('/a', 5000)
+    assert not gate.allows('/b', 200)
+    assert gate.refused == {'/a': 2, '/b': 1} and gate.total == 3
+    assert len(warnings) == 2
+    assert '/a' in warnings[0] and '101-byte' in warnings[0] and '100-byte' in warnings[0]
+    assert gate.summary() == ('refused 3 messages above the 100-byte transport limit '
+                              '(/a: 2, /b: 1)')
+    assert SizeGate(10, warnings.append).summary() == ''
 
 
 def _corrupt(path: Path, how: str) -> Path:
@@ -524,6 +577,30 @@ def test_cli_play_remap_include_exclude(tmp_path: Path) -> None:
     assert got['/renamed/image'] == expect['/renamed/image']
     assert got['/gps/fix'] == expect['/gps/fix']
     assert got['/cam/image'] == [] and got['/cam/image/compressed'] == []
+
+
+@pytest.mark.slow
+def test_cli_play_refuses_messages_above_the_limit(tmp_path: Path) -> None:
+    """Images above --max-message-bytes stay home, named once, counted; the rest goes out."""
+    rows = write_bag(tmp_path / 'bag', 'mcap', n=4, own=False)
+    image = [d for t, _, d in rows if t == '/cam/image']
+    limit = len(image[0]) - 1  # every image 1 byte over; fixes and compressed well under
+    assert max(len(d) for t, _, d in rows if t != '/cam/image') < limit
+    listen = {'/cam/image': 'sensor_msgs/msg/Image', '/gps/fix': 'sensor_msgs/msg/NavSatFix',
+              '/cam/image/compressed': 'sensor_msgs/msg/CompressedImage'}
+    expect = {t: [dds_padded(d) for tt, _, d in rows if tt == t] for t in listen
+              if t != '/cam/image'}
+    got, proc = _replay(tmp_path / 'bag', listen, expect,
+                        ['--rate', '5', '--max-message-bytes', str(limit)])
+    assert proc.returncode == 0, proc.stderr
+    assert got['/cam/image'] == []
+    for topic, datas in expect.items():
+        assert got[topic] == datas, topic
+    assert proc.stderr.count('refusing a') == 1, proc.stderr
+    assert f'/cam/image: refusing a {len(image[0])}-byte message, above the {limit}-byte' \
+        in proc.stderr
+    assert f'refused 4 messages above the {limit}-byte transport limit (/cam/image: 4)' \
+        in proc.stderr
 
 
 @pytest.mark.slow

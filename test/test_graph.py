@@ -1,33 +1,14 @@
 """The node graph on the tiny synthetic world: services, topics, and offline = online."""
 
-import contextlib
 import json
-import subprocess
 import time
-import sys
 
 import numpy as np
 import pytest
 
-from conftest import REPO, child_env
+from conftest import running_node
 
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is a required dependency')
-
-
-@contextlib.contextmanager
-def running_node(module, *ros_args):
-    """Run a node in a subprocess and rclpy here; the dict yielded gets the node's log 'out'."""
-    proc = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *ros_args], cwd=REPO,
-                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    rclpy.init()
-    log = {'proc': proc}
-    try:
-        yield log
-    finally:
-        rclpy.try_shutdown()
-        proc.terminate()
-        log['out'] = proc.communicate(timeout=20)[0]
 
 
 @pytest.fixture(scope='module')

@@ -4,7 +4,6 @@ Each class of bad message is sent to a running node between good images: the goo
 still processed, the bad ones counted per reason in /diagnostics.
 """
 
-import contextlib
 import json
 import signal
 import subprocess
@@ -14,32 +13,11 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, child_env
+from conftest import REPO, child_env, running_node
 
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is a required dependency')
 
 NATIVE_CRASH = ('terminate called', 'Aborted at', 'stack trace', 'Traceback', 'core dumped')
-
-
-@contextlib.contextmanager
-def running(module, *ros_args):
-    """Run a node in a subprocess and rclpy here; the dict yielded gets the node's log 'out'."""
-    proc = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *ros_args], cwd=REPO,
-                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    rclpy.init()
-    log = {'proc': proc}
-    try:
-        yield log
-    finally:
-        rclpy.try_shutdown()
-        proc.send_signal(signal.SIGINT)
-        try:
-            log['out'] = proc.communicate(timeout=30)[0]
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            log['out'] = proc.communicate()[0]
-        log['rc'] = proc.returncode
 
 
 @pytest.fixture(scope='module')
@@ -111,9 +89,10 @@ def test_feature_matcher_survives_every_bad_input_class(world):
     from cvdsfm_ros.msg import FrontendStatus, ImageFeatures
     from cvdsfm_ros.nodes.common import RELIABLE_QOS
     datum_args, d = _datum_args(world)
-    with running('cvdsfm_ros.nodes.feature_matcher', *datum_args, '-p', 'preset:=sift+nn',
-                 '-p', 'vehicles.names:=[ground0,drone0]', '-p', 'vehicles.kinds:=[ground,aerial]',
-                 '-p', 'queue_size:=2', '-p', 'status_period_s:=0.5') as log:
+    args = ['-p', 'preset:=sift+nn', '-p', 'vehicles.names:=[ground0,drone0]',
+            '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'queue_size:=2',
+            '-p', 'status_period_s:=0.5']
+    with running_node('cvdsfm_ros.nodes.feature_matcher', *datum_args, *args) as log:
         node = rclpy.create_node('faults_test')
         feats, status = [], []
         node.create_subscription(ImageFeatures, 'features', feats.append, RELIABLE_QOS)
@@ -240,10 +219,10 @@ def test_cross_view_prior_survives_bad_compressed_images_and_fixes(world):
     frame = LocalFrame(Datum(d['lat_deg'], d['lon_deg'], d.get('alt_m', 0.0)))
     ds = load_dataset(world)
     drones = [f for f in ds.frames if f.kind == 'aerial'][:3]
-    with running('cvdsfm_ros.nodes.cross_view_prior', *datum_args,
-                 '-p', f'raster_path:={world / "satellite.tif"}',
-                 '-p', 'vehicles.names:=[drone0]', '-p', 'vehicles.kinds:=[aerial]',
-                 '-p', 'vehicles.compressed:=true', '-p', 'fix_wait_s:=0.0') as log:
+    args = ['-p', f'raster_path:={world / "satellite.tif"}', '-p', 'vehicles.names:=[drone0]',
+            '-p', 'vehicles.kinds:=[aerial]', '-p', 'vehicles.compressed:=true',
+            '-p', 'fix_wait_s:=0.0', '-p', 'queue_size:=20']  # nothing dropped for a full queue
+    with running_node('cvdsfm_ros.nodes.cross_view_prior', *datum_args, *args) as log:
         node = rclpy.create_node('faults_cvp_test')
         priors = []
         node.create_subscription(CrossViewPrior, 'cross_view/prior', priors.append,

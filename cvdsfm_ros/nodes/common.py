@@ -170,6 +170,32 @@ def vehicle_topic(vehicle: str, name: str) -> str:
     return '/' + parts if vehicle.startswith('/') else parts
 
 
+def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: Any,
+                              on_info: Callable[[str, Any], None],
+                              on_image: Optional[Callable[[str, Any], None]] = None) -> None:
+    """Subscribe to every vehicle's fix, heading, camera info (and images when ``on_image``).
+
+    Images are raw ``<image_topic>`` or ``<image_topic>/compressed`` with
+    ``vehicles.compressed``; the heading topic only when ``vehicles.heading_topic`` is set.
+    """
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
+    for vehicle in vehicles.names:
+        def sub(msg_type: Any, name: str, callback: Callable[[str, Any], None],
+                v: str = vehicle) -> None:
+            node.create_subscription(msg_type, vehicle_topic(v, name),
+                                     lambda m: callback(v, m), SENSOR_QOS)
+
+        if on_image is not None:
+            if vehicles.compressed:
+                sub(CompressedImage, vehicles.image_topic + '/compressed', on_image)
+            else:
+                sub(Image, vehicles.image_topic, on_image)
+        sub(CameraInfo, vehicles.camera_info_topic, on_info)
+        sub(NavSatFix, vehicles.fix_topic, fixes.add)
+        if vehicles.heading_topic:
+            sub(Imu, vehicles.heading_topic, headings.add)
+
+
 def run_node(node_factory: Callable[[], Node], args: Optional[List[str]] = None,
              threads: int = 2) -> int:
     """Run a node the standard way: init, spin, stop on SIGINT / SIGTERM, clean up, exit 0.

@@ -19,16 +19,13 @@ from rclpy.node import Node
 from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
-from cvdsfm_ros.core.types import Intrinsics
-from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config,
-                                     image_id, run_node, stamp_to_ns, vehicle_topic)
+from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
+                                     stamp_to_ns, subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
-from cvdsfm_ros.nodes.conversions import (camera_info_to_intrinsics, covariance3_to_list,
-                                          tile_from_msg)
+from cvdsfm_ros.nodes.conversions import covariance3_to_list, tile_from_msg
 from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer, MapPoseBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
-from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
-                                     image_input_problem)
+from cvdsfm_ros.nodes.inputs import VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 
@@ -50,10 +47,10 @@ class CrossViewPriorNode(Node):
                                                RELIABLE_QOS)
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
-        self.intrinsics: Dict[str, Optional[Intrinsics]] = {}
-        self.rejects = RejectCounter(self.get_logger().warn)
-        self.errors = ErrorLog(self.get_logger())
-        self.stamp_gate = StampGate()
+        self.inputs = VehicleInputs(self.get_logger(), self.vehicles.max_image_pixels)
+        self.intrinsics = self.inputs.intrinsics
+        self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
+        self.stamp_gate = self.inputs.stamps
         self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
         self.headings = HeadingBuffer(self.vehicles, self.rejects)
         self.priors_valid = self.priors_invalid = 0
@@ -95,56 +92,22 @@ class CrossViewPriorNode(Node):
 
     def _subscribe(self) -> None:
         from cvdsfm_ros.msg import CameraPose
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
         if self.cfg.map_pose_topic:
             self.create_subscription(CameraPose, self.cfg.map_pose_topic,
                                      lambda m: self.map_poses.add(m.vehicle, m), RELIABLE_QOS)
-        for vehicle in self.vehicles.names:
-            topic = vehicle_topic(vehicle, self.vehicles.image_topic)
-            if self.vehicles.compressed:
-                self.create_subscription(CompressedImage, topic + '/compressed',
-                                         lambda m, v=vehicle: self._on_image(v, m), SENSOR_QOS)
-            else:
-                self.create_subscription(Image, topic, lambda m, v=vehicle: self._on_image(v, m),
-                                         SENSOR_QOS)
-            self.create_subscription(
-                CameraInfo, vehicle_topic(vehicle, self.vehicles.camera_info_topic),
-                lambda m, v=vehicle: self._on_info(v, m), SENSOR_QOS)
-            self.create_subscription(
-                NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
-                lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
-            if self.vehicles.heading_topic:
-                self.create_subscription(
-                    Imu, vehicle_topic(vehicle, self.vehicles.heading_topic),
-                    lambda m, v=vehicle: self.headings.add(v, m), SENSOR_QOS)
+        subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
+                                  self._on_image)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
-        problem = camera_info_problem(msg)
-        if problem is not None:
-            self.rejects.refuse('camera_info', f'camera info of {vehicle} (previous calibration '
-                                'kept)', problem)
-            return
-        self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
+        self.inputs.camera_info(vehicle, msg)
 
     def _on_image(self, vehicle: str, msg: Any) -> None:
-        if not self.estimators:
-            return
-        problem = image_input_problem(msg, self.vehicles.max_image_pixels, self.stamp_gate,
-                                      vehicle)
-        if problem is not None:
-            iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
-            self.rejects.refuse('image', f'image {iid}', problem)
-            return
-        self.worker.put((vehicle, msg), vehicle)
+        if self.estimators and self.inputs.admit_image(vehicle, msg):
+            self.worker.put((vehicle, msg), vehicle)
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg = item
-        iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
-        from cvdsfm_ros.core.features.types import ImageFormatError
-        if isinstance(error, ImageFormatError):
-            self.rejects.refuse('image', f'image {iid}', ('undecodable', str(error)))
-        else:
-            self.errors.record(error, f'estimating the prior of {iid}')
+        self.inputs.worker_error(vehicle, msg, error, 'estimating the prior of')
 
     def _health(self) -> List[Report]:
         values = worker_values(self.worker)

@@ -11,21 +11,19 @@ from __future__ import annotations
 import collections
 import dataclasses
 import threading
-from typing import Any, Deque, Dict, List, Optional
+from typing import Any, Deque, List, Optional
 
 import numpy as np
 from rclpy.node import Node
 
 from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
-from cvdsfm_ros.nodes.common import (RELIABLE_QOS, SENSOR_QOS, declare_config, image_id,
-                                     run_node, stamp_to_ns, vehicle_topic)
+from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
+                                     stamp_to_ns, subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
-from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
 from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
-from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
-                                     image_input_problem)
+from cvdsfm_ros.nodes.inputs import VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
@@ -90,10 +88,10 @@ class FeatureMatcher(Node):
         self.feature_cfg = None
         self.lock = threading.Lock()
         self.seen = _SeenImages(self.cfg.max_kept_images)
-        self.intrinsics: Dict[str, Any] = {}
-        self.rejects = RejectCounter(self.get_logger().warn)
-        self.errors = ErrorLog(self.get_logger())
-        self.stamp_gate = StampGate()
+        self.inputs = VehicleInputs(self.get_logger(), self.vehicles.max_image_pixels)
+        self.intrinsics = self.inputs.intrinsics
+        self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
+        self.stamp_gate = self.inputs.stamps
         self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
         self.headings = HeadingBuffer(self.vehicles, self.rejects)
         self.kinds = self.vehicles.kind_of()
@@ -117,53 +115,19 @@ class FeatureMatcher(Node):
                                f'{", ".join(self.vehicles.names)}')
 
     def _subscribe(self) -> None:
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
-        for vehicle in self.vehicles.names:
-            topic = vehicle_topic(vehicle, self.vehicles.image_topic)
-            if self.vehicles.compressed:
-                self.create_subscription(CompressedImage, topic + '/compressed',
-                                         lambda m, v=vehicle: self._on_image(v, m), SENSOR_QOS)
-            else:
-                self.create_subscription(Image, topic, lambda m, v=vehicle: self._on_image(v, m),
-                                         SENSOR_QOS)
-            self.create_subscription(
-                CameraInfo, vehicle_topic(vehicle, self.vehicles.camera_info_topic),
-                lambda m, v=vehicle: self._on_info(v, m), SENSOR_QOS)
-            self.create_subscription(
-                NavSatFix, vehicle_topic(vehicle, self.vehicles.fix_topic),
-                lambda m, v=vehicle: self.fixes.add(v, m), SENSOR_QOS)
-            if self.vehicles.heading_topic:
-                self.create_subscription(
-                    Imu, vehicle_topic(vehicle, self.vehicles.heading_topic),
-                    lambda m, v=vehicle: self.headings.add(v, m), SENSOR_QOS)
+        subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
+                                  self._on_image)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
-        problem = camera_info_problem(msg)
-        if problem is not None:
-            self.rejects.refuse('camera_info', f'camera info of {vehicle} (previous calibration '
-                                'kept)', problem)
-            return
-        self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
+        self.inputs.camera_info(vehicle, msg)
 
     def _on_image(self, vehicle: str, msg: Any) -> None:
-        if self.pipeline is None:
-            return
-        problem = image_input_problem(msg, self.vehicles.max_image_pixels, self.stamp_gate,
-                                      vehicle)
-        if problem is not None:
-            iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
-            self.rejects.refuse('image', f'image {iid}', problem)
-            return
-        self.worker.put((vehicle, msg, None), vehicle)
+        if self.pipeline is not None and self.inputs.admit_image(vehicle, msg):
+            self.worker.put((vehicle, msg, None), vehicle)
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg, _ = item
-        iid = image_id(vehicle, stamp_to_ns(msg.header.stamp))
-        from cvdsfm_ros.core.features.types import ImageFormatError
-        if isinstance(error, ImageFormatError):
-            self.rejects.refuse('image', f'image {iid}', ('undecodable', str(error)))
-        else:
-            self.errors.record(error, f'processing image {iid}')
+        self.inputs.worker_error(vehicle, msg, error, 'processing image')
 
     def _decode(self, msg: Any) -> np.ndarray:
         from cvdsfm_ros.core.features.imageio import decode_compressed, decode_ros_image

@@ -24,14 +24,11 @@ from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import attach_gps, gps_prior_observation
 from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_QOS,
                                      declare_config, image_id, ns_to_stamp, run_node,
-                                     stamp_to_ns,
-                                     vehicle_topic)
+                                     stamp_to_ns, subscribe_vehicle_sensors, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report
-from cvdsfm_ros.nodes.conversions import camera_info_to_intrinsics
-from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, camera_info_problem,
-                                     features_problem)
+from cvdsfm_ros.nodes.inputs import VehicleInputs, features_problem
 from cvdsfm_ros.nodes.nav_output import (NavGate, OdomBuffer, inflation_to_gate, odometry_matrix,
                                          transform_msg)
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
@@ -52,7 +49,7 @@ class MapperNode(Node):
         from cvdsfm_ros.msg import MapperStatus
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Path
-        from sensor_msgs.msg import CameraInfo, Imu, NavSatFix, PointCloud2
+        from sensor_msgs.msg import NavSatFix, PointCloud2
         self.camera_pose_pub = self.create_publisher(CameraPose, self.cfg.camera_poses_topic,
                                                      RELIABLE_QOS)
         self.pose_pubs, self.fix_pubs, self.path_pubs = {}, {}, {}
@@ -83,7 +80,6 @@ class MapperNode(Node):
         self.stamps: Dict[str, int] = {}
         self.vehicle_of: Dict[str, str] = {}
         self.nav_gate = NavGate()
-        self.intrinsics: Dict[str, Any] = {}
         self.image_fix: Dict[str, Any] = {}  # each image's GNSS fix, for the nav gate
         self.odom = OdomBuffer()
         self.nav_no_odom = 0
@@ -112,21 +108,15 @@ class MapperNode(Node):
                                  RELIABLE_QOS)
         self.create_subscription(CrossViewPrior, self.cfg.prior_topic, self._on_prior,
                                  RELIABLE_QOS)
-        self.rejects = RejectCounter(self.get_logger().warn)
-        self.errors = ErrorLog(self.get_logger())
+        self.inputs = VehicleInputs(self.get_logger(), self.vehicles.max_image_pixels)
+        self.intrinsics = self.inputs.intrinsics
+        self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
         self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
         self.headings = HeadingBuffer(self.vehicles, self.rejects)
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
+        subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info)
         for v in self.vehicles.names:
-            self.create_subscription(NavSatFix, vehicle_topic(v, self.vehicles.fix_topic),
-                                     lambda m, v=v: self.fixes.add(v, m), SENSOR_QOS)
-            self.create_subscription(CameraInfo,
-                                     vehicle_topic(v, self.vehicles.camera_info_topic),
-                                     lambda m, v=v: self._on_info(v, m), SENSOR_QOS)
-            if self.vehicles.heading_topic:
-                self.create_subscription(Imu, vehicle_topic(v, self.vehicles.heading_topic),
-                                         lambda m, v=v: self.headings.add(v, m), SENSOR_QOS)
             if self.cfg.odom_topic:
                 from nav_msgs.msg import Odometry
                 self.create_subscription(Odometry, vehicle_topic(v, self.cfg.odom_topic),
@@ -200,12 +190,7 @@ class MapperNode(Node):
                                                        self.cfg.prior_wait_s, prior)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
-        problem = camera_info_problem(msg)
-        if problem is not None:
-            self.rejects.refuse('camera_info', f'camera info of {vehicle} (previous calibration '
-                                'kept)', problem)
-            return
-        self.intrinsics[vehicle] = camera_info_to_intrinsics(msg)
+        self.inputs.camera_info(vehicle, msg)
 
     def _gps_of(self, vehicle: str, stamp_ns: int) -> Tuple[Optional[np.ndarray], Any]:
         """Return (ENU position, sigma) of the fix nearest an image in time, else (None, None)."""
