@@ -77,11 +77,11 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Set, Tuple
 
 import numpy as np
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from cvdsfm_ros.cli.demo import ensure_world, graph_params  # noqa: E402
 from cvdsfm_ros.launcher import GRAPH_NODES, Launcher  # noqa: E402
 from cvdsfm_ros.resources import ros_environment  # noqa: E402
 
@@ -145,26 +145,13 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
 
 def world_dir(out: Path) -> Path:
     """Return the tiny world (seed 0) in ``out/world``, rendering it when it is not there."""
-    world = out / 'world'
-    if (world / 'world.json').exists():
-        print(f'[faults] reusing the tiny world in {world}', flush=True)
-        return world
-    from cvdsfm_ros.core.synth.config import PRESETS
-    from cvdsfm_ros.core.synth.writer import generate
-    print(f'[faults] rendering the tiny world into {world}', flush=True)
-    generate(world, PRESETS['tiny'], seed=0, preset='tiny', progress=False, overwrite=True)
-    return world
+    return ensure_world(out / 'world', 'tiny', 0, say=lambda t: print(f'[faults] {t}',
+                                                                      flush=True))
 
 
 def write_params(world: Path, out: Path, features: str) -> Path:
-    """Write the demo's parameter file (``demo._params``), without map saving."""
-    from cvdsfm_ros.cli.demo import _params
-    path = _params(world, argparse.Namespace(features=features, out=out),
-                   out / 'faults_params.yaml')
-    doc = yaml.safe_load(path.read_text())
-    doc['mapper']['ros__parameters']['save_dir'] = ''
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    """Write the graph's parameter file (the demo's, without map saving)."""
+    return graph_params(world, features, out / 'faults_params.yaml')
 
 
 def real_frames(world: Path) -> List[Tuple[str, int]]:

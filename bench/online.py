@@ -70,11 +70,11 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from cvdsfm_ros.cli.demo import ensure_world, graph_params  # noqa: E402
 from cvdsfm_ros.launcher import GRAPH_NODES, Launcher  # noqa: E402
 from cvdsfm_ros.resources import ros_environment  # noqa: E402
 
@@ -122,21 +122,12 @@ def cli(*words: str) -> List[str]:
 
 def world_dir(base: Path, preset: str, seed: int) -> Path:
     """Return the world of ``preset`` / ``seed`` in ``base``, rendering it when it is missing."""
-    world = base / 'world'
-    if (world / 'world.json').exists():
-        log(f'reusing the {preset!r} world (seed {seed}) in {world}')
-        return world
-    from cvdsfm_ros.core.synth.config import PRESETS
-    from cvdsfm_ros.core.synth.writer import generate
-    if preset not in PRESETS:
-        raise RuntimeError(f'unknown preset {preset!r}; known: {", ".join(sorted(PRESETS))}')
-    c = PRESETS[preset]
-    log(f'rendering the {preset!r} world (seed {seed}: {c.ground_num_frames} ground '
-        f'{c.ground_width_px}x{c.ground_height_px} + {c.drone_num_frames} aerial '
-        f'{c.drone_width_px}x{c.drone_height_px} images) into {world}')
     t0 = time.monotonic()
-    generate(world, c, seed=seed, preset=preset, progress=False, overwrite=True)
-    log(f'rendered in {time.monotonic() - t0:.0f} s')
+    try:
+        world = ensure_world(base / 'world', preset, seed, say=log)
+    except KeyError as e:
+        raise RuntimeError(str(e.args[0])) from None
+    log(f'world ready in {time.monotonic() - t0:.0f} s')
     return world
 
 
@@ -327,13 +318,7 @@ class Monitor:
 
 def write_params(world: Path, run_dir: Path, features: str) -> Path:
     """Write ``cvdsfm demo``'s parameter file for the run, without map saving."""
-    from cvdsfm_ros.cli.demo import _params
-    path = _params(world, argparse.Namespace(features=features, out=run_dir),
-                   run_dir / 'params.yaml')
-    doc = yaml.safe_load(path.read_text())
-    doc['mapper']['ros__parameters']['save_dir'] = ''
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    return graph_params(world, features, run_dir / 'params.yaml')
 
 
 def wait_for_graph(launcher: Launcher, monitor: Monitor, timeout_s: float) -> None:

@@ -43,14 +43,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from cvdsfm_ros.cli.demo import ensure_world, graph_params  # noqa: E402
 from cvdsfm_ros.launcher import GRAPH_NODES, Launcher  # noqa: E402
 from cvdsfm_ros.resources import ros_environment  # noqa: E402
 
@@ -80,31 +80,17 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
 
 def world_dir(out: Path) -> Path:
     """Return the tiny world in ``out``, rendering it when it is not there yet."""
-    world = out / 'world_tiny_0'
-    if (world / 'world.json').exists():
-        print(f'[soak] reusing the tiny world in {world}', flush=True)
-        return world
-    from cvdsfm_ros.core.synth.config import PRESETS
-    from cvdsfm_ros.core.synth.writer import generate
-    print(f'[soak] rendering the tiny world into {world}', flush=True)
-    generate(world, PRESETS['tiny'], seed=0, preset='tiny', progress=False, overwrite=True)
-    return world
+    return ensure_world(out / 'world_tiny_0', 'tiny', 0,
+                        say=lambda t: print(f'[soak] {t}', flush=True))
 
 
 def write_params(world: Path, out: Path, features: str, queue_size: int,
                  max_kept_images: int = 0) -> Path:
-    """Write the demo's parameter file, with live-stream queueing and without map saving."""
-    from cvdsfm_ros.cli.demo import _params
-    path = _params(world, argparse.Namespace(features=features, out=out),
-                   out / 'soak_params.yaml')
-    doc = yaml.safe_load(path.read_text())
-    doc['feature_matcher']['ros__parameters'].update(
-        {'queue_size': int(queue_size), 'drop_policy': 'drop_oldest'})
+    """Write the graph's parameter file, with live-stream queueing and without map saving."""
+    fm: Dict[str, Any] = {'queue_size': int(queue_size), 'drop_policy': 'drop_oldest'}
     if max_kept_images > 0:
-        doc['feature_matcher']['ros__parameters']['max_kept_images'] = int(max_kept_images)
-    doc['mapper']['ros__parameters']['save_dir'] = ''
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+        fm['max_kept_images'] = int(max_kept_images)
+    return graph_params(world, features, out / 'soak_params.yaml', {'feature_matcher': fm})
 
 
 def rss_mb(pid: int) -> float:

@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Any, Callable, Dict, List, Optional
 
 import yaml
 
@@ -41,20 +41,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _world(args: argparse.Namespace) -> Path:
-    world = args.out / f'world_{args.preset}_{args.seed}'
-    if (world / 'world.json').exists() and not args.regenerate:
+    try:
+        return ensure_world(args.out / f'world_{args.preset}_{args.seed}', args.preset,
+                            args.seed, args.regenerate,
+                            say=lambda t: print(f'[demo] {t}', flush=True), progress=True)
+    except KeyError as e:
+        raise CliError(str(e.args[0])) from None
+
+
+def ensure_world(world: Path, preset: str, seed: int, regenerate: bool = False,
+                 say: Callable[[str], None] = print, progress: bool = False) -> Path:
+    """Return the synthetic world in ``world``, rendering it when missing, old or asked to.
+
+    Raises KeyError naming the known presets for an unknown one.
+    """
+    from cvdsfm_ros.core.synth.config import PRESETS
+    if (world / 'world.json').exists() and not regenerate:
         meta = json.loads((world / 'world.json').read_text())
         if all('heading' in v.get('topics', {}) for v in meta.get('vehicles', {}).values()):
-            print(f'[demo] reusing the synthetic world in {world}', flush=True)
+            say(f'reusing the synthetic world in {world}')
             return world
-        print('[demo] the world there was written by an older version (no heading topic): '
-              'rendering it again', flush=True)
-    from cvdsfm_ros.core.synth.config import PRESETS
+        say('the world there was written by an older version (no heading topic): rendering '
+            'it again')
+    if preset not in PRESETS:
+        raise KeyError(f'unknown preset {preset!r}; known: {sorted(PRESETS)}')
     from cvdsfm_ros.core.synth.writer import generate
-    if args.preset not in PRESETS:
-        raise CliError(f'unknown preset {args.preset!r}; known: {sorted(PRESETS)}')
-    print(f'[demo] rendering the {args.preset!r} synthetic world into {world}', flush=True)
-    generate(world, PRESETS[args.preset], seed=args.seed, preset=args.preset, overwrite=True)
+    say(f'rendering the {preset!r} synthetic world (seed {seed}) into {world}')
+    generate(world, PRESETS[preset], seed=seed, preset=preset, overwrite=True,
+             progress=progress)
     return world
 
 
@@ -64,6 +78,17 @@ def _vehicles(world: Path) -> Dict[str, str]:
 
 
 def _params(world: Path, args: argparse.Namespace, path: Path) -> Path:
+    return graph_params(world, args.features, path,
+                        {'mapper': {'save_dir': str((args.out / 'map').resolve())}})
+
+
+def graph_params(world: Path, features: str, path: Path,
+                 overrides: Optional[Dict[str, Dict[str, Any]]] = None) -> Path:
+    """Write the graph's parameter YAML for a synthetic world; ``overrides`` per node name.
+
+    Every image is processed (the feature_matcher queues up to 1000 per vehicle, refusing the
+    newest beyond); the mapper saves no map unless an override gives it a ``save_dir``.
+    """
     meta = json.loads((world / 'world.json').read_text())
     vehicles = _vehicles(world)
     datum = meta['datum']
@@ -74,15 +99,17 @@ def _params(world: Path, args: argparse.Namespace, path: Path) -> Path:
     if all(mounts):
         common['vehicles.camera_mount_rpy_deg'] = [float(x) for m in mounts for x in m]
     raster = str((world / meta.get('satellite', 'satellite.tif')).resolve())
-    doc = {
-        '/**': {'ros__parameters': common},
-        'tile_server': {'ros__parameters': {'raster_path': raster}},
-        'cross_view_prior': {'ros__parameters': {'raster_path': raster}},
-        'feature_matcher': {'ros__parameters': {'preset': args.features,
-                                                'drop_policy': 'drop_newest',
-                                                'queue_size': 1000}},
-        'mapper': {'ros__parameters': {'save_dir': str((args.out / 'map').resolve())}},
+    nodes: Dict[str, Dict[str, Any]] = {
+        'tile_server': {'raster_path': raster},
+        'cross_view_prior': {'raster_path': raster},
+        'feature_matcher': {'preset': features, 'drop_policy': 'drop_newest',
+                            'queue_size': 1000},
+        'mapper': {'save_dir': ''},
     }
+    for node, values in (overrides or {}).items():
+        nodes.setdefault(node, {}).update(values)
+    doc = {'/**': {'ros__parameters': common}}
+    doc.update({n: {'ros__parameters': v} for n, v in nodes.items()})
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 

@@ -248,20 +248,59 @@ def pose_marginals(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values,
     landmarks: independent given the poses), and the dense information matrix left on the
     poses is inverted; each pose gets its 6x6 block. Equal to iSAM2's marginals when ``at`` is
     its linearization point, and far cheaper than asking iSAM2 pose by pose once most poses
-    share the root clique. Memory: two (6 x poses)^2 matrices. Raises numpy's LinAlgError
-    when the poses are not constrained (information not positive definite).
+    share the root clique. Raises numpy's LinAlgError when the poses are not constrained
+    (information not positive definite).
+
+    Memory: the linearized factors, two (6 x poses)^2 matrices and the dense factors left by
+    ``chunk`` eliminated variables at a time, each added into the poses' information matrix
+    before the next chunk: a landmark seen by k poses leaves one of (6 k + 1)^2 doubles, so
+    eliminating all of them at once held as much again as iSAM2's Bayes tree.
     """
     lin = factors.linearize(at)
-    if other_keys:
-        order = gtsam.Ordering()
-        for k in other_keys:
-            order.push_back(k)
-        lin = lin.eliminatePartialSequential(order)[1]  # no junction tree to build
-    order = gtsam.Ordering()
-    for k in pose_keys:
-        order.push_back(k)
+    col = {int(k): 6 * i for i, k in enumerate(pose_keys)}
     n = 6 * len(pose_keys)
-    inv_chol = lower_triangular_inverse(np.linalg.cholesky(lin.augmentedHessian(order)[:n, :n]))
+    info = np.zeros((n, n))
+
+    def add(f) -> None:
+        """Add a factor on poses only into ``info``."""
+        keys = [int(k) for k in f.keys()]
+        if keys:
+            idx = np.concatenate([np.arange(col[k], col[k] + 6) for k in keys])
+            info[np.ix_(idx, idx)] += np.asarray(f.augmentedInformation())[:-1, :-1]
+
+    others = {int(k) for k in other_keys}
+    groups: Dict[int, list] = {}  # eliminated variable -> the factors on it
+    for i in range(lin.size()):
+        f = lin.at(i)
+        if f is None:  # a removed factor's slot
+            continue
+        mine = {int(k) for k in f.keys()} & others
+        if len(mine) > 1:  # two eliminated variables in one factor: all of them at once
+            groups = {}
+            lin = lin.eliminatePartialSequential(_ordering(other_keys))[1]
+            break
+        if mine:
+            groups.setdefault(mine.pop(), []).append(f)
+    todo = list(groups)
+    for s in range(0, len(todo), chunk):
+        g = gtsam.GaussianFactorGraph()
+        for k in todo[s:s + chunk]:
+            for f in groups.pop(k):
+                g.push_back(f)
+        rest = g.eliminatePartialSequential(_ordering(todo[s:s + chunk]))[1]
+        for j in range(rest.size()):
+            if rest.at(j) is not None:
+                add(rest.at(j))
+        del g, rest
+    for i in range(lin.size()):
+        f = lin.at(i)
+        if f is not None and not ({int(k) for k in f.keys()} & others):
+            add(f)
+    del lin
+    chol = np.linalg.cholesky(info)
+    del info
+    inv_chol = lower_triangular_inverse(chol)
+    del chol
     out = {}
     for i, k in enumerate(pose_keys):  # Sigma = inv(L)^T inv(L); inv(L) is lower triangular
         cols = inv_chol[6 * i:, 6 * i:6 * i + 6]
