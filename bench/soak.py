@@ -26,8 +26,11 @@ What levels off and what grows:
 - tile_server: serves one raster: flat.
 - mapper: the map itself grows with every registered image: poses, landmarks and their
   observations in the factor graph and the track tables, the image id -> stamp / vehicle maps
-  and the per-vehicle paths it republishes. Its RSS rises with the map size (roughly linearly
-  in images and landmarks); only its fix buffer (200 per vehicle) is bounded.
+  and the per-vehicle paths it republishes; only its fix buffer (200 per vehicle) is bounded.
+  Most of it is iSAM2's Bayes tree: each landmark seen by k poses holds a dense (6 k + 1)^2
+  matrix of doubles. A soak sees the same landmarks again on every pass, so k, and the memory
+  per new image, grow with the passes: RSS grows quadratically in them (about 2 MB per image
+  at k = 30; ``bench/mapper_memory.py`` reproduces it without ROS).
 """
 
 from __future__ import annotations

@@ -660,6 +660,23 @@ def test_setting_overrides_are_typed_and_checked(capsys):
     assert 'nope' in capsys.readouterr().err
 
 
+def test_joint_pose_marginals_landmarks_in_chunks(full_run):
+    """Landmarks eliminated a few at a time (bounded memory) give the one-pass marginals."""
+    g = full_run[0].graph
+    theta = ga.linearization_point_view(g.isam)
+    keys = [int(k) for k in theta.keys()]
+    poses = [k for k in keys if ga.is_pose_key(k)]
+    others = [k for k in keys if not ga.is_pose_key(k)]
+    factors = g.isam.getFactorsUnsafe()
+    whole = ga.pose_marginals(factors, theta, poses, others, chunk_bytes=1 << 40)
+    for chunk in (None, 1, 200_000):  # automatic, one landmark per chunk, a few each
+        part = ga.pose_marginals(factors, theta, poses, others, chunk_bytes=chunk)
+        assert part.keys() == whole.keys()
+        for k, c in whole.items():
+            assert np.allclose(part[k], c, rtol=1e-8, atol=1e-10 * np.abs(c).max()), chunk
+    assert any(np.allclose(whole[k], g.marginal(k), rtol=1e-6) for k in poses[:3])
+
+
 def test_lower_triangular_inverse_by_blocks():
     """The blocked triangular inverse behind the joint pose marginals equals numpy's inverse."""
     rng = np.random.default_rng(3)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import re
-from typing import Dict, Iterable, Optional, Sequence
+from typing import Dict, Iterable, List, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -241,7 +241,8 @@ def batch_lm(g: gtsam.NonlinearFactorGraph, init: gtsam.Values, max_iterations: 
 
 
 def pose_marginals(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values,
-                   pose_keys: Sequence[int], other_keys: Sequence[int]) -> Dict[int, np.ndarray]:
+                   pose_keys: Sequence[int], other_keys: Sequence[int],
+                   chunk_bytes: Optional[int] = None) -> Dict[int, np.ndarray]:
     """Marginal covariances of all ``pose_keys`` at once (Schur complement, one dense inverse).
 
     The factors are linearized at ``at``, every other variable is eliminated (for SfM the
@@ -251,52 +252,61 @@ def pose_marginals(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values,
     share the root clique. Raises numpy's LinAlgError when the poses are not constrained
     (information not positive definite).
 
-    Memory: the linearized factors, two (6 x poses)^2 matrices and the dense factors left by
-    ``chunk`` eliminated variables at a time, each added into the poses' information matrix
-    before the next chunk: a landmark seen by k poses leaves one of (6 k + 1)^2 doubles, so
-    eliminating all of them at once held as much again as iSAM2's Bayes tree.
+    Memory: the linearized factors, a few dense (6 x poses)^2 matrices, and the dense factor
+    each eliminated landmark leaves on the k poses seeing it, (6 k + 1)^2 doubles: as much
+    again as iSAM2's Bayes tree holds when all are eliminated at once. Where that sum is larger
+    than two of the pose matrices plus 32 MiB, the landmarks are eliminated in chunks of 32 MiB
+    (at least one pose matrix) of those factors, each chunk added into the poses' information
+    before the next; ``chunk_bytes`` sets the chunk size instead.
     """
     lin = factors.linearize(at)
     col = {int(k): 6 * i for i, k in enumerate(pose_keys)}
-    n = 6 * len(pose_keys)
-    info = np.zeros((n, n))
-
-    def add(f) -> None:
-        """Add a factor on poses only into ``info``."""
-        keys = [int(k) for k in f.keys()]
-        if keys:
-            idx = np.concatenate([np.arange(col[k], col[k] + 6) for k in keys])
-            info[np.ix_(idx, idx)] += np.asarray(f.augmentedInformation())[:-1, :-1]
-
     others = {int(k) for k in other_keys}
     groups: Dict[int, list] = {}  # eliminated variable -> the factors on it
+    direct = []  # factors on poses only
     for i in range(lin.size()):
         f = lin.at(i)
         if f is None:  # a removed factor's slot
             continue
         mine = {int(k) for k in f.keys()} & others
         if len(mine) > 1:  # two eliminated variables in one factor: all of them at once
-            groups = {}
-            lin = lin.eliminatePartialSequential(_ordering(other_keys))[1]
+            groups, direct = {k: [] for k in others}, [lin.at(j) for j in range(lin.size())]
             break
         if mine:
             groups.setdefault(mine.pop(), []).append(f)
-    todo = list(groups)
-    for s in range(0, len(todo), chunk):
+        else:
+            direct.append(f)
+    del lin
+    size = {k: 8 * (6 * len(fs) + 1) ** 2 for k, fs in groups.items()}  # ~1 pose per factor
+    dense = 8 * (6 * len(pose_keys)) ** 2
+    total = sum(size.values())
+    if chunk_bytes is not None:
+        budget = chunk_bytes
+    else:  # chunks only where they save memory
+        budget = total if total <= 2 * dense + (32 << 20) else max(32 << 20, dense)
+    chunks: List[List[int]] = [[]]
+    used = 0
+    for k in groups:
+        if used + size[k] > budget and chunks[-1]:
+            chunks.append([])
+            used = 0
+        chunks[-1].append(k)
+        used += size[k]
+    info = None
+    for c, keys in enumerate(chunks):
         g = gtsam.GaussianFactorGraph()
-        for k in todo[s:s + chunk]:
+        for k in keys:
             for f in groups.pop(k):
                 g.push_back(f)
-        rest = g.eliminatePartialSequential(_ordering(todo[s:s + chunk]))[1]
-        for j in range(rest.size()):
-            if rest.at(j) is not None:
-                add(rest.at(j))
-        del g, rest
-    for i in range(lin.size()):
-        f = lin.at(i)
-        if f is not None and not ({int(k) for k in f.keys()} & others):
-            add(f)
-    del lin
+        if c == len(chunks) - 1:  # the factors on poses only pass through the last one
+            for f in direct:
+                if f is not None:
+                    g.push_back(f)
+            del direct
+        rest = g.eliminatePartialSequential(_ordering(keys))[1] if keys else g
+        del g
+        info = _add_information(info, col, rest)
+        del rest
     chol = np.linalg.cholesky(info)
     del info
     inv_chol = lower_triangular_inverse(chol)
@@ -306,6 +316,37 @@ def pose_marginals(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values,
         cols = inv_chol[6 * i:, 6 * i:6 * i + 6]
         out[int(k)] = cols.T @ cols
     return out
+
+
+def _add_information(info: Optional[np.ndarray], col: Dict[int, int],
+                     graph: gtsam.GaussianFactorGraph) -> np.ndarray:
+    """Return ``info`` plus the information of linear factors on poses (columns from ``col``).
+
+    ``info`` None: a new matrix (the graph's own where it holds every pose).
+    """
+    n = 6 * len(col)
+    key_set = graph.keys()  # held: iterating a temporary KeySet reads freed memory
+    keys = sorted({int(k) for k in key_set}, key=col.__getitem__)
+    if not keys:
+        return np.zeros((n, n)) if info is None else info
+    hessian = np.asarray(graph.augmentedHessian(_ordering(keys)))[:-1, :-1]
+    if 6 * len(keys) == n:  # every pose, in order
+        if info is None:
+            return hessian
+        info += hessian
+        return info
+    if info is None:
+        info = np.zeros((n, n))
+    idx = (np.array([col[k] for k in keys])[:, None] + np.arange(6)).ravel()
+    info[np.ix_(idx, idx)] += hessian
+    return info
+
+
+def _ordering(keys: Iterable[int]) -> gtsam.Ordering:
+    order = gtsam.Ordering()
+    for k in keys:
+        order.push_back(k)
+    return order
 
 
 def lower_triangular_inverse(lower: np.ndarray, leaf: int = 384) -> np.ndarray:
