@@ -23,7 +23,7 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run
                                      stamp_to_ns, subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
 from cvdsfm_ros.nodes.conversions import covariance3_to_list, tile_from_msg
-from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer, MapPoseBuffer
+from cvdsfm_ros.nodes.fixes import MapPoseBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
 from cvdsfm_ros.nodes.inputs import VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
@@ -47,12 +47,9 @@ class CrossViewPriorNode(Node):
                                                RELIABLE_QOS)
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
-        self.inputs = VehicleInputs(self.get_logger(), self.vehicles.max_image_pixels)
-        self.intrinsics = self.inputs.intrinsics
+        self.inputs = VehicleInputs(self.get_logger(), self.vehicles, self.frame)
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
-        self.stamp_gate = self.inputs.stamps
-        self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
-        self.headings = HeadingBuffer(self.vehicles, self.rejects)
+        self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.priors_valid = self.priors_invalid = 0
         self.map_poses = MapPoseBuffer(self.vehicles.names, self.cfg.map_pose_speed_mps,
                                        math.radians(self.cfg.map_pose_yaw_rate_deg_s))
@@ -112,7 +109,7 @@ class CrossViewPriorNode(Node):
     def _health(self) -> List[Report]:
         values = worker_values(self.worker)
         values.update(priors_valid=self.priors_valid, priors_invalid=self.priors_invalid,
-                      late_images=self.stamp_gate.late,
+                      late_images=self.inputs.stamps.late,
                       rejected_by_reason=self.rejects.snapshot(),
                       last_error=self.errors.last or 'none')
         rising = {'dropped': self.worker.dropped, 'rejected': self.rejects.total,
@@ -174,7 +171,7 @@ class CrossViewPriorNode(Node):
             heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
         pitch = self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None
         est = estimate_prior(self.estimators[kind], self._tile, image,
-                             self.intrinsics.get(vehicle), kind, gps_xy, sigma,
+                             self.inputs.intrinsics.get(vehicle), kind, gps_xy, sigma,
                              heading_rad=heading, heading_sigma_rad=heading_sigma,
                              altitude_m=altitude, pitch_rad=pitch)
         out = CrossViewPrior()

@@ -21,7 +21,6 @@ from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
                                      stamp_to_ns, subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
-from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
 from cvdsfm_ros.nodes.inputs import VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
@@ -88,12 +87,9 @@ class FeatureMatcher(Node):
         self.feature_cfg = None
         self.lock = threading.Lock()
         self.seen = _SeenImages(self.cfg.max_kept_images)
-        self.inputs = VehicleInputs(self.get_logger(), self.vehicles.max_image_pixels)
-        self.intrinsics = self.inputs.intrinsics
+        self.inputs = VehicleInputs(self.get_logger(), self.vehicles, self.frame)
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
-        self.stamp_gate = self.inputs.stamps
-        self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
-        self.headings = HeadingBuffer(self.vehicles, self.rejects)
+        self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.kinds = self.vehicles.kind_of()
         try:
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
@@ -123,10 +119,10 @@ class FeatureMatcher(Node):
 
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if self.pipeline is not None and self.inputs.admit_image(vehicle, msg):
-            self.worker.put((vehicle, msg, None), vehicle)
+            self.worker.put((vehicle, msg), vehicle)
 
     def _on_error(self, item: Any, error: BaseException) -> None:
-        vehicle, msg, _ = item
+        vehicle, msg = item
         self.inputs.worker_error(vehicle, msg, error, 'processing image')
 
     def _decode(self, msg: Any) -> np.ndarray:
@@ -140,7 +136,7 @@ class FeatureMatcher(Node):
         from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
         from cvdsfm_ros.core.features.verify import verify_matches
         from cvdsfm_ros.core.pipeline import view_direction
-        vehicle, msg, _ = item
+        vehicle, msg = item
         image = self._decode(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
         iid = image_id(vehicle, stamp_ns)
@@ -152,7 +148,7 @@ class FeatureMatcher(Node):
         direction = view_direction(self.kinds.get(vehicle, 'ground'),
                                    None if heading is None else heading.yaw_rad)
         feats = self.pipeline.extract(image)
-        intr = self.intrinsics.get(vehicle)
+        intr = self.inputs.intrinsics.get(vehicle)
         K = intr.K if intr is not None else None  # noqa: N806
         self.features_pub.publish(self._features_msg(msg.header, iid, vehicle, feats))
         with self.lock:
@@ -227,7 +223,7 @@ class FeatureMatcher(Node):
 
     def _health(self) -> List[Report]:
         values = worker_values(self.worker)
-        values.update(preset=self.cfg.preset, late_images=self.stamp_gate.late,
+        values.update(preset=self.cfg.preset, late_images=self.inputs.stamps.late,
                       rejected_by_reason=self.rejects.snapshot(),
                       last_error=self.errors.last or 'none')
         rising = {'dropped': self.worker.dropped, 'rejected': self.rejects.total,

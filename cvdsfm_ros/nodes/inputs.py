@@ -229,14 +229,17 @@ def features_problem(msg: Any, keypoints: np.ndarray, kinds: Dict[str, str]) -> 
 
 
 class VehicleInputs:
-    """What a node shares about its vehicles' inputs: counters, calibrations, image admission."""
+    """A node's vehicle inputs: counters, calibrations, fixes, headings, image admission."""
 
-    def __init__(self, logger: Any, max_image_pixels: int) -> None:
+    def __init__(self, logger: Any, vehicles: Any, frame: Any) -> None:
+        from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
         self.rejects = RejectCounter(logger.warn)
         self.errors = ErrorLog(logger)
         self.stamps = StampGate()
         self.intrinsics: Dict[str, Any] = {}
-        self.max_image_pixels = int(max_image_pixels)
+        self.max_image_pixels = int(vehicles.max_image_pixels)
+        self.fixes = FixBuffer.for_vehicles(frame, vehicles, self.rejects)
+        self.headings = HeadingBuffer(vehicles, self.rejects)
 
     def camera_info(self, vehicle: str, msg: Any) -> None:
         """Take a CameraInfo as the vehicle's calibration, or refuse it (keeping the old one)."""

@@ -26,7 +26,6 @@ from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_
                                      declare_config, image_id, ns_to_stamp, run_node,
                                      stamp_to_ns, subscribe_vehicle_sensors, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
-from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report
 from cvdsfm_ros.nodes.inputs import VehicleInputs, features_problem
 from cvdsfm_ros.nodes.nav_output import (NavGate, OdomBuffer, inflation_to_gate, odometry_matrix,
@@ -108,11 +107,9 @@ class MapperNode(Node):
                                  RELIABLE_QOS)
         self.create_subscription(CrossViewPrior, self.cfg.prior_topic, self._on_prior,
                                  RELIABLE_QOS)
-        self.inputs = VehicleInputs(self.get_logger(), self.vehicles.max_image_pixels)
-        self.intrinsics = self.inputs.intrinsics
+        self.inputs = VehicleInputs(self.get_logger(), self.vehicles, self.frame)
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
-        self.fixes = FixBuffer.for_vehicles(self.frame, self.vehicles, self.rejects)
-        self.headings = HeadingBuffer(self.vehicles, self.rejects)
+        self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info)
@@ -155,7 +152,7 @@ class MapperNode(Node):
             kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2).astype(float)
             problem = features_problem(msg, kp, self.kinds)
             if problem is None:
-                intr = self.intrinsics.get(vehicle)
+                intr = self.inputs.intrinsics.get(vehicle)
                 if intr is not None and (intr.width_px, intr.height_px) != (
                         int(msg.image_width), int(msg.image_height)):
                     intr = None  # the calibration is of another image size
