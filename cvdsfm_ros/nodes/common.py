@@ -30,6 +30,11 @@ SENSOR_QOS = qos_profile_sensor_data
 LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL,
                          history=HistoryPolicy.KEEP_LAST)
+# Small, frequent sensor inputs (fixes, headings, camera infos): best effort like SensorDataQoS
+# but deep enough to ride out a callback held up by an update (a flood of 10 Hz fixes is 5 s).
+SMALL_SENSOR_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT,
+                              durability=DurabilityPolicy.VOLATILE,
+                              history=HistoryPolicy.KEEP_LAST)
 # A pose output in AMCL's style: KeepLast(1), reliable, transient local.
 POSE_QOS = LATCHED_QOS
 # Navigation measurements (one per image): reliable, transient local, a few deep so a burst of
@@ -181,15 +186,16 @@ def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: A
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
     for vehicle in vehicles.names:
         def sub(msg_type: Any, name: str, callback: Callable[[str, Any], None],
-                v: str = vehicle) -> None:
+                v: str = vehicle, qos: Any = SMALL_SENSOR_QOS) -> None:
             node.create_subscription(msg_type, vehicle_topic(v, name),
-                                     lambda m: callback(v, m), SENSOR_QOS)
+                                     lambda m: callback(v, m), qos)
 
         if on_image is not None:
             if vehicles.compressed:
-                sub(CompressedImage, vehicles.image_topic + '/compressed', on_image)
+                sub(CompressedImage, vehicles.image_topic + '/compressed', on_image,
+                    qos=SENSOR_QOS)
             else:
-                sub(Image, vehicles.image_topic, on_image)
+                sub(Image, vehicles.image_topic, on_image, qos=SENSOR_QOS)
         sub(CameraInfo, vehicles.camera_info_topic, on_info)
         sub(NavSatFix, vehicles.fix_topic, fixes.add)
         if vehicles.heading_topic:
