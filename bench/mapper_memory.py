@@ -163,10 +163,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f'# {len(prob.images)} frames per pass, '
           f'{np.mean([len(i.keypoints) for i in prob.images]):.0f} keypoints per image, '
           f'{args.steps_per_image} steps per image; MiB', flush=True)
-    print('| images | registered | prior-only | waiting | landmarks | obs/landmark | factors '
-          '| RSS | peak RSS | RSS trimmed | Python heap | iSAM2 landmark cliques '
+    print('| images | registered | localized | prior-only | waiting | landmarks | obs/landmark '
+          '| factors | RSS | peak RSS | RSS trimmed | Python heap | iSAM2 landmark cliques '
           '| RSS trimmed per image (KiB) | s |')
-    print('|' + '---|' * 14)
+    print('|' + '---|' * 15)
     if args.tracemalloc:
         tracemalloc.start(1)
     last_rss, last_n = trimmed_rss_mb(), 0
@@ -196,8 +196,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             peak_rss_mb(reset=True)
             heap = f'{tracemalloc.get_traced_memory()[0] / MB:.1f}' if args.tracemalloc else '-'
             per = (trimmed - last_rss) * 1024.0 / max(n - last_n, 1)
-            print(f"| {n} | {st['registered']} | {st['prior_only']} | {st['waiting']} | "
-                  f"{st['landmarks']} | {np.mean(k) if k else 0:.1f} | {len(m.graph.specs)} | "
+            print(f"| {n} | {st['registered']} | {st['localized']} | {st['prior_only']} | "
+                  f"{st['waiting']} | {st['landmarks']} | {np.mean(k) if k else 0:.1f} | "
+                  f"{len(m.graph.specs)} | "
                   f'{rss:.0f} | {peak:.0f} | {trimmed:.0f} | {heap} | '
                   f'{isam2_landmark_bytes(m) / MB:.1f} | {per:.0f} | '
                   f'{time.perf_counter() - t0:.0f} |', flush=True)

@@ -24,13 +24,15 @@ What levels off and what grows:
 - cross_view_prior: a BoundedWorker queue (``queue_size`` per vehicle), FixBuffer (200 per
   vehicle), the newest map pose per vehicle, one estimator per vehicle: flat.
 - tile_server: serves one raster: flat.
-- mapper: the map itself grows with every registered image: poses, landmarks and their
-  observations in the factor graph and the track tables, the image id -> stamp / vehicle maps
-  and the per-vehicle paths it republishes; only its fix buffer (200 per vehicle) is bounded.
-  Most of it is iSAM2's Bayes tree: each landmark seen by k poses holds a dense (6 k + 1)^2
-  matrix of doubles. A soak sees the same landmarks again on every pass, so k, and the memory
-  per new image, grow with the passes: RSS grows quadratically in them (about 2 MB per image
-  at k = 30; ``bench/mapper_memory.py`` reproduces it without ROS).
+- mapper: a revisit (a PnP pose within ``mapping.revisit_radius_m`` / ``revisit_angle_deg``
+  of a registered image of its camera) is localized against the map without joining it, and
+  prior-only images are solved outside iSAM2: on a looped bag the map (poses, landmarks,
+  factors, iSAM2's Bayes tree) stays the size of the first pass. What still grows per image:
+  the keypoints and matches of the newest ``revisit_keep_images`` localized and
+  ``prior_only_keep_images`` prior-only images (capped), and a record of a few KB per image
+  (pose, prior, stamp, vehicle, path entry). Before, every pass added its poses and one
+  observation per landmark, and iSAM2's dense (6 k + 1)^2 block per landmark seen by k poses
+  grew quadratically with the passes (``bench/mapper_memory.py`` shows both without ROS).
 """
 
 from __future__ import annotations
@@ -119,8 +121,8 @@ class Watch:
 
     def on_mapper(self, msg: object) -> None:
         """Keep the mapper's image counts."""
-        keys = ('images_received', 'images_registered', 'images_prior_only', 'images_waiting',
-                'landmarks', 'errors')
+        keys = ('images_received', 'images_registered', 'images_localized', 'images_prior_only',
+                'images_waiting', 'landmarks', 'errors')
         with self.lock:
             self.mapper = {k: int(getattr(msg, k)) for k in keys if hasattr(msg, k)}
 
@@ -300,7 +302,8 @@ def print_table(samples: Dict[str, List[Tuple[float, float]]], watch: Watch) -> 
     print(f'\nimages: feature_matcher received {f.get("frames_received", "?")}, processed '
           f'{f.get("frames_processed", "?")}, dropped {f.get("frames_dropped", "?")}; mapper '
           f'received {m.get("images_received", "?")}, registered '
-          f'{m.get("images_registered", "?")}, prior only {m.get("images_prior_only", "?")}, '
+          f'{m.get("images_registered", "?")}, localized {m.get("images_localized", "?")}, '
+          f'prior only {m.get("images_prior_only", "?")}, '
           f'waiting {m.get("images_waiting", "?")}', flush=True)
 
 

@@ -6,6 +6,8 @@ std_msgs/Header header
 uint32 images_received
 uint32 images_registered
 uint32 images_prior_only
+# Revisits localized against the map without joining it (bounded memory on revisits).
+uint32 images_localized
 uint32 images_rejected
 uint32 images_waiting
 # Landmarks in the map.

@@ -11,10 +11,12 @@ of images whose horizontal map-frame error lies inside the k-sigma ellipse of th
 covariance, for a 2-D Gaussian 1 - exp(-k^2 / 2) = 39.3 / 86.5 / 98.9 %). All also per kind
 and per mode.
 
-Coverage counts an image as estimated whatever its mode (registered, prior_only, gps);
-``registered`` counts mode 'registered' only. Estimates are matched to images by name, by a
-"<vehicle>/<stamp_ns>" image id, else by stamp (TUM files have no names). The yaw error needs
-the true rotation, so it is null on real sets whose ground truth is GPS only.
+Coverage counts an image as estimated whatever its mode (registered, localized, prior_only,
+gps); ``registered`` counts the images posed by reprojection: modes 'registered' and
+'localized' (a revisit posed against the map without joining it). Estimates are matched to
+images by name, by a "<vehicle>/<stamp_ns>" image id, else by stamp (TUM files have no
+names). The yaw error needs the true rotation, so it is null on real sets whose ground truth
+is GPS only.
 """
 
 from __future__ import annotations
@@ -195,7 +197,7 @@ class EvalReport:
         aligned = _stats([r.aligned_error_m for r in images], pct)
         out = {
             'estimated': len(images),
-            'registered': sum(r.mode == 'registered' for r in images),
+            'registered': sum(r.mode in ('registered', 'localized') for r in images),
             'aligned_error_m': {k: aligned[k] for k in ('min', 'mean', 'max', 'rmse')},
             'absolute_horizontal_m': _pick(_stats([r.horizontal_error_m for r in images], pct)),
             'absolute_vertical_m': _pick(_stats([r.vertical_error_m for r in images], pct)),

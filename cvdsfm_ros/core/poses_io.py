@@ -21,14 +21,14 @@ from cvdsfm_ros.core.rotations import matrix_from_quat, quat_from_matrix
 
 logger = logging.getLogger(__name__)
 
-MODES = ('registered', 'prior_only', 'gps')
+MODES = ('registered', 'localized', 'prior_only', 'gps')
 CSV_COLUMNS = ('name', 'kind', 'vehicle', 'stamp_ns', 'x_m', 'y_m', 'z_m', 'qw', 'qx', 'qy',
                'qz', 'mode', 'cov_xx', 'cov_xy', 'cov_yy', 'cov_zz', 'cov_yaw')
 CAMERA_POSE_TYPE = 'cvdsfm_ros/msg/CameraPose'
 POSE_COV_TYPE = 'geometry_msgs/msg/PoseWithCovarianceStamped'
 # CameraPose.kind / .mode constants (msg/CrossViewPrior.msg, msg/CameraPose.msg).
 MSG_KINDS = {0: 'ground', 1: 'aerial'}
-MSG_MODES = {0: 'registered', 1: 'prior_only'}
+MSG_MODES = {0: 'registered', 1: 'prior_only', 2: 'localized'}
 
 
 class PosesError(ValueError):

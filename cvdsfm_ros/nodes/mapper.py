@@ -300,8 +300,9 @@ class MapperNode(Node):
             msg.header.frame_id = self.datum.map_frame
             msg.image_id, msg.vehicle = iid, vehicle
             msg.kind = 1 if self.kinds.get(vehicle) == 'aerial' else 0
-            msg.mode = CameraPose.MODE_PRIOR_ONLY if p.mode == 'prior_only' else \
-                CameraPose.MODE_REGISTERED
+            msg.mode = {'prior_only': CameraPose.MODE_PRIOR_ONLY,
+                        'localized': CameraPose.MODE_LOCALIZED}.get(p.mode,
+                                                                    CameraPose.MODE_REGISTERED)
             msg.pose.pose = matrix_to_pose(p.T_map_cam)
             msg.pose.covariance = ros_covariance(p.cov6)
             msg.num_observations = int(p.num_observations)
@@ -419,6 +420,7 @@ class MapperNode(Node):
             s.images_received = int(st.get('received', 0))
             s.images_registered = int(st.get('registered', 0))
             s.images_prior_only = int(st.get('prior_only', 0))
+            s.images_localized = int(st.get('localized', 0))
             s.images_rejected = int(st.get('rejected', 0))
             s.images_waiting = int(st.get('waiting', 0))
             s.landmarks = int(st.get('landmarks', 0))
@@ -437,7 +439,8 @@ class MapperNode(Node):
         with self.lock:
             st = dict(self.mapper.status())
             waiting_priors = len(self.gps_fallback)
-        values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'waiting',
+        values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'localized',
+                                         'waiting',
                                          'landmarks', 'pieces', 'global_updates', 'state')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
                       gps_fallbacks_waiting=waiting_priors, nav_late=self.nav_gate.late,

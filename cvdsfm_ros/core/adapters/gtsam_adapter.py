@@ -240,6 +240,11 @@ def batch_lm(g: gtsam.NonlinearFactorGraph, init: gtsam.Values, max_iterations: 
     return x
 
 
+def marginal_of(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values, key: int) -> np.ndarray:
+    """Marginal covariance of one variable of a (small) graph linearized at ``at``."""
+    return np.asarray(gtsam.Marginals(factors, at).marginalCovariance(key))
+
+
 def pose_marginals(factors: gtsam.NonlinearFactorGraph, at: gtsam.Values,
                    pose_keys: Sequence[int], other_keys: Sequence[int],
                    chunk_bytes: Optional[int] = None) -> Dict[int, np.ndarray]:
@@ -377,6 +382,11 @@ def nearby_key(err: Exception) -> Optional[int]:
 def brief(err: Exception) -> str:
     """One-line form of a GTSAM exception message."""
     return ' '.join(str(err).split())[:160]
+
+
+def pose_exp(xi: np.ndarray) -> np.ndarray:
+    """SE(3) exponential map of [rotation, translation] as a 4x4 matrix (Pose3.Expmap)."""
+    return matrix(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)))
 
 
 def rot_exp(w: np.ndarray) -> np.ndarray:

@@ -39,6 +39,17 @@ class MapperConfig:
     trust_pnp_inliers: int = _f(100, 'a PnP pose with this many inliers that agrees with the '
                                      'image GPS registers even when the cross-view prior '
                                      'disagrees; that prior is left out (0 = never)', 0)
+    revisit_radius_m: float = _f(0.5, 'an image whose PnP pose lies this close to a registered '
+                                      'image of its camera (and within revisit_angle_deg) is '
+                                      'localized against the map, not added: bounded memory '
+                                      'on revisits (0 = every image joins the map)', 0.0)
+    revisit_angle_deg: float = _f(10.0, 'orientation difference to that image, at most', 0.0,
+                                  180.0)
+    revisit_keep_images: int = _f(200, 'newest localized images whose keypoint-landmark table '
+                                       'stays for later matches (older keep their pose)', 0)
+    prior_only_keep_images: int = _f(500, 'newest prior-only images whose keypoints and '
+                                          'matches stay so they can register later (older '
+                                          'keep their prior-only pose)', 0)
     retry_after_registrations: int = _f(5, 'retry a failed image after this many new '
                                            'registrations (or 20% more correspondences)', 1)
     nbv_num_candidates: int = _f(3, 'candidates per step for which PnP (and Unc) is computed',

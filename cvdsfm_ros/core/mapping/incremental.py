@@ -32,7 +32,9 @@ import numpy as np
 
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
 from cvdsfm_ros.core.adapters import pycolmap_adapter as pc
+from cvdsfm_ros.core.mapping import prior_only as po
 from cvdsfm_ros.core.mapping import priors as pr
+from cvdsfm_ros.core.mapping import revisits as rv
 from cvdsfm_ros.core.mapping.config import MapperConfig
 from cvdsfm_ros.core.mapping.graph import FactorBuilder, FactorSpec, Graph
 from cvdsfm_ros.core.mapping.tracks import (Tracks, feat, max_ray_angle_deg, project,
@@ -43,6 +45,7 @@ from cvdsfm_ros.core.types import AERIAL, KINDS, Intrinsics
 LOG = logging.getLogger(__name__)
 
 WAITING, REGISTERED, PRIOR_ONLY = 'waiting', 'registered', 'prior_only'
+LOCALIZED = rv.LOCALIZED  # a revisit: posed against the map without joining it
 
 # z sigma of the weak prior of an image whose own GPS altitude is the only height known: its
 # GPS factor sets z alone (the weak prior keeps roll and pitch)
@@ -98,6 +101,7 @@ class StepResult:
     changed: Dict[Hashable, PoseResult] = field(default_factory=dict)
     registered: List[Hashable] = field(default_factory=list)
     prior_only: List[Hashable] = field(default_factory=list)
+    localized: List[Hashable] = field(default_factory=list)
     rejected: List[Hashable] = field(default_factory=list)
     duration_s: float = 0.0
 
@@ -115,6 +119,11 @@ class _Img:
     failed_at: int = 0  # correspondences at the last failed PnP
     failed_reg: int = 0  # registrations in the map at the last failure
     prior_outlier: bool = False  # x/y/yaw prior overruled by a strongly supported PnP pose
+    anchor: Optional[int] = None  # LOCALIZED: the registered image it revisits,
+    T_rel: Optional[np.ndarray] = None  # noqa: N815 - its pose in the anchor's frame
+    cov_rel: Optional[np.ndarray] = None  # and the PnP covariance of that (body frame)
+    T_fixed: Optional[np.ndarray] = None  # noqa: N815 - PRIOR_ONLY (geo): solved alone
+    cov_fixed: Optional[np.ndarray] = None  # its body-frame marginal
 
 
 class Mapper:
@@ -157,6 +166,9 @@ class Mapper:
         self.num_rejected = 0
         self.num_merged = 0  # duplicate landmarks merged into another
         self.num_registrations = 0
+        self.num_localized = 0
+        self._loc_data = rv.new_table()  # localized images whose keypoint tables are kept
+        self._prior_only_data = rv.new_table()  # prior-only images whose features are kept
         self.last_update_s = 0.0
         self._reported: Dict[Hashable, np.ndarray] = {}
         # pose key -> body-frame marginal, recomputed a few per step: first the stale ones
@@ -310,7 +322,9 @@ class Mapper:
         had = img.prior is not None
         img.prior = p
         self._terrain_sample(img)
-        if self.geo and img.slot is not None and not had:
+        if self.geo and img.state == PRIOR_ONLY and img.slot is None:
+            po.place(self, img)  # placed again from the new prior
+        elif self.geo and img.slot is not None and not had:
             self._add_prior_factors(img, self._pose_key(img), [])
         return True
 
@@ -838,11 +852,13 @@ class Mapper:
         """2D-3D correspondences (keypoint, landmark) of an image through its matches."""
         qs, lms = [], []
         for other in self.tracks.neighbors.get(img.idx, {}):
-            if other not in reg:
+            if other not in reg and other not in self._loc_data:
                 continue
             m = self.tracks.matches(img.idx, other)
             lm = self.tracks.feat_lm[other][m[:, 1]]
             ok = lm >= 0
+            if other not in reg:  # a localized image's table: its landmarks may have gone
+                ok &= np.fromiter((j in self._lm_table for j in lm), bool, len(lm))
             qs.append(m[ok, 0])
             lms.append(lm[ok])
         if not qs:
@@ -863,8 +879,9 @@ class Mapper:
         reg = {i.idx: i for i in self._registered()}
         cands = []
         for img in self.by_idx:
-            if img.state == REGISTERED or not any(o in reg for o in
-                                                  self.tracks.neighbors.get(img.idx, {})):
+            if img.state in (REGISTERED, LOCALIZED) or not any(
+                    o in reg or o in self._loc_data
+                    for o in self.tracks.neighbors.get(img.idx, {})):
                 continue
             q, lm = self._correspondences(img, reg)
             if len(q) < c.min_correspondences or (
@@ -891,6 +908,9 @@ class Mapper:
         if best is None:
             return False
         _, img, T, q, lm = best
+        anchor = rv.anchor_for(self, img, T)
+        if anchor is not None and img.state == WAITING:
+            return rv.localize(self, img, T, q, lm, anchor, res)
         return self._register(img, T, q, lm, reg, res)
 
     def _pnp(self, img: _Img, q: np.ndarray, lm: np.ndarray):
@@ -981,6 +1001,8 @@ class Mapper:
         if self.graph.defer:
             self.graph.refine_local([key], self.cfg.local_refine_iterations)
         self.num_registrations += 1
+        img.T_fixed = img.cov_fixed = None  # a prior-only image joined the map
+        po.joined(self, img)
         res.registered.append(img.obs.image_id)
         self._filter_landmarks(key)
         if self.cfg.merge_landmarks:
@@ -1220,8 +1242,10 @@ class Mapper:
 
     # ------------------------------------------------------------------ prior-only
     def _place_prior_only(self, res: StepResult) -> None:
-        """Images that could not register but have a prior are placed from it alone."""
-        specs, vals = [], {}
+        """Images that could not register but have a prior are placed from it alone.
+
+        In the geo frame each is solved on its own, outside the map (see prior_only).
+        """
         for img in self.by_idx:
             if img.state != WAITING:
                 continue
@@ -1229,18 +1253,11 @@ class Mapper:
             if img.prior is None or img.steps_waited <= self.cfg.prior_only_after_steps:
                 continue
             img.state = PRIOR_ONLY
-            res.prior_only.append(img.obs.image_id)
-            if not self.geo:
-                continue
-            key = self._new_slot(img)
-            vals[key] = ga.pose3(self._prior_pose(img))
             img.n_map_matches = 0
-            specs += self._weak_specs(img, key)
-            specs += self._add_prior_factors(img, key, [], apply=False)
-        if specs:
-            self._commit(specs, vals)
-            if self.graph.defer:
-                self.graph.refine_local(vals, self.cfg.local_refine_iterations)
+            res.prior_only.append(img.obs.image_id)
+            po.keep(self, img)
+            if self.geo:
+                po.place(self, img)
 
     # ------------------------------------------------------------------ Variant A alignment
     def _update_alignment(self) -> None:
@@ -1292,16 +1309,27 @@ class Mapper:
                 cov = np.diag([0, 0, zs ** 2, tilt ** 2, tilt ** 2, 0.0])
                 cov[np.ix_([0, 1, 5], [0, 1, 5])] = pc3
             return PoseResult(T, cov, PRIOR_ONLY, 0)
-        if img.slot is None or img.state not in (REGISTERED, PRIOR_ONLY):
-            return None
-        key = self._pose_key(img)
-        if not self.graph.has(key):
-            return None
-        T = self._current_T(img)
-        cov = None
-        if with_cov:
-            m = self._marginal(key)
-            cov = None if m is None else ga.pose_cov_to_ros(m, T[:3, :3])
+        if img.state == PRIOR_ONLY and img.T_fixed is not None:
+            cov = None
+            if with_cov and img.cov_fixed is not None:
+                cov = ga.pose_cov_to_ros(img.cov_fixed, img.T_fixed[:3, :3])
+            return PoseResult(img.T_fixed, cov, PRIOR_ONLY, 0)
+        if img.state == LOCALIZED:
+            r = rv.pose(self, img, with_cov)
+            if r is None:
+                return None
+            T, m = r
+            n_obs = img.n_map_matches
+        else:
+            if img.slot is None or img.state not in (REGISTERED, PRIOR_ONLY):
+                return None
+            key = self._pose_key(img)
+            if not self.graph.has(key):
+                return None
+            T = self._current_T(img)
+            m = self._marginal(key) if with_cov else None
+            n_obs = self._num_proj(key)
+        cov = None if m is None else ga.pose_cov_to_ros(m, T[:3, :3])
         if not self.geo and self.alignment is not None:
             s, R, t = self.alignment
             T2 = np.eye(4)
@@ -1312,7 +1340,7 @@ class Mapper:
                 A[:3, :3], A[3:, 3:] = s * R, R
                 cov = A @ cov @ A.T
             T = T2
-        return PoseResult(T, cov, img.state, self._num_proj(key))
+        return PoseResult(T, cov, img.state, n_obs)
 
     def _marginal(self, key: int) -> Optional[np.ndarray]:
         """Body-frame marginal of a pose (cached): iSAM2's, or for a deferred pose its local one.
@@ -1414,7 +1442,8 @@ class Mapper:
         else:
             state = 'mapping_aligned' if self.alignment is not None else 'mapping_local'
         return {'received': len(self.by_idx), 'registered': states.count(REGISTERED),
-                'prior_only': states.count(PRIOR_ONLY), 'rejected': self.num_rejected,
+                'prior_only': states.count(PRIOR_ONLY), 'localized': states.count(LOCALIZED),
+                'rejected': self.num_rejected,
                 'waiting': states.count(WAITING), 'landmarks': len(self._lm_table),
                 'mean_reprojection_px': self.mean_reprojection_px(),
                 'last_update_s': self.last_update_s, 'state': state,
@@ -1422,8 +1451,9 @@ class Mapper:
                 'merged_landmarks': self.num_merged, 'global_updates': self.graph.num_flushes,
                 'deferred_images': n_deferred, 'errors': self.num_errors,
                 'last_error': self.last_error,
-                'message': f'{self.num_pieces} map pieces, {n_deferred} images refined '
-                           f'locally, waiting for the next global update'}
+                'message': f'{self.num_pieces} map pieces, {states.count(LOCALIZED)} revisits '
+                           f'localized' + (f', {n_deferred} images refined locally, waiting '
+                                           f'for the next global update' if n_deferred else '')}
 
     def observations(self) -> Dict[Hashable, ImageObservation]:
         """Return every image received so far: image id -> its observation."""

@@ -115,7 +115,19 @@ def _write(m, d: Path, extra: Optional[Mapping[str, Any]]) -> None:
                        [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
                        'prior': prior_to_json(img.prior), 'state': img.state,
                        'slot': img.slot, 'n_map_matches': img.n_map_matches,
-                       'steps_waited': img.steps_waited, 'prior_outlier': img.prior_outlier})
+                       'steps_waited': img.steps_waited, 'prior_outlier': img.prior_outlier,
+                       'anchor': img.anchor,
+                       'T_rel': None if img.T_rel is None else np.asarray(img.T_rel).tolist(),
+                       'cov_rel': None if img.cov_rel is None
+                       else np.asarray(img.cov_rel).tolist(),
+                       'T_fixed': None if img.T_fixed is None
+                       else np.asarray(img.T_fixed).tolist(),
+                       'cov_fixed': None if img.cov_fixed is None
+                       else np.asarray(img.cov_fixed).tolist()})
+    for idx in m._loc_data:  # the kept keypoint -> landmark tables of localized images
+        t = m.tracks.feat_lm[idx]
+        kp = np.flatnonzero(t >= 0)
+        arrays[f'loc_{idx}'] = np.column_stack([kp, t[kp]]).astype(np.int64)
     pairs = sorted(m.tracks.pairs)
     for n, (a, b) in enumerate(pairs):
         arrays[f'm_{n}'] = m.tracks.pairs[(a, b)]
@@ -143,7 +155,8 @@ def _write(m, d: Path, extra: Optional[Mapping[str, Any]]) -> None:
             'alignment': None if m.alignment is None else
             [m.alignment[0], m.alignment[1].tolist(), m.alignment[2].tolist()],
             'next_slot': m.next_slot, 'next_lm': m.next_lm, 'num_rejected': m.num_rejected,
-            'num_registrations': m.num_registrations,
+            'num_registrations': m.num_registrations, 'num_localized': m.num_localized,
+            'localized_tables': list(m._loc_data), 'prior_only_kept': list(m._prior_only_data),
             'num_pieces': m.num_pieces, 'num_merged': m.num_merged,
             'init_tried': [[a, b, n] for (a, b), n in m._init_tried.items()],
             'focal_next': dict(m._focal_next),
@@ -361,6 +374,12 @@ def _build(meta: dict, arr: _Arrays, config: Optional[MapperConfig]):
         img = _Img(n, o, cam_id, prior_from_json(im['id'], im['prior']), im['state'],
                    im['slot'], im['n_map_matches'], im['steps_waited'])
         img.prior_outlier = bool(im.get('prior_outlier', False))  # absent in older maps
+        img.anchor = im.get('anchor')
+        img.T_rel = None if im.get('T_rel') is None else np.array(im['T_rel'], float)
+        img.cov_rel = None if im.get('cov_rel') is None else np.array(im['cov_rel'], float)
+        img.T_fixed = None if im.get('T_fixed') is None else np.array(im['T_fixed'], float)
+        img.cov_fixed = None if im.get('cov_fixed') is None \
+            else np.array(im['cov_fixed'], float)
         m._terrain_sample(img)
         m.images[o.image_id] = img
         m.by_idx.append(img)
@@ -386,6 +405,13 @@ def _build(meta: dict, arr: _Arrays, config: Optional[MapperConfig]):
     m.next_slot, m.next_lm = meta['next_slot'], meta['next_lm']
     m.num_rejected, m.num_registrations = meta['num_rejected'], meta['num_registrations']
     m.num_pieces = int(meta.get('num_pieces', 0))  # the rest: absent in older maps
+    m.num_localized = int(meta.get('num_localized', 0))
+    for idx in meta.get('localized_tables', []):
+        t = np.asarray(arr[f'loc_{idx}'], np.int64).reshape(-1, 2)
+        m.tracks.feat_lm[int(idx)][t[:, 0]] = t[:, 1]
+        m._loc_data[int(idx)] = None
+    for idx in meta.get('prior_only_kept', []):
+        m._prior_only_data[int(idx)] = None
     m.num_merged = int(meta.get('num_merged', 0))
     m._init_tried = {(int(a), int(b)): int(n) for a, b, n in meta.get('init_tried', [])}
     m._focal_next = {str(v): int(n) for v, n in meta.get('focal_next', {}).items()}

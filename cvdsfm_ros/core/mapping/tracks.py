@@ -36,6 +36,7 @@ class Tracks:
         self.pairs: Dict[Tuple[int, int], np.ndarray] = {}  # (a, b), a < b -> (M, 2)
         self.neighbors: Dict[int, Dict[int, int]] = {}  # img -> {other: num matches}
         self.feat_lm: Dict[int, np.ndarray] = {}  # img -> (N,) landmark id or -1
+        self._removed_since_rebuild = 0
 
     def add_image(self, img: int, num_kp: int) -> None:
         """Create the landmark table of an image."""
@@ -78,6 +79,29 @@ class Tracks:
         self.neighbors.setdefault(b, {})[a] = len(idx)
         for qa, qb in idx:
             self._union(feat(a, qa), feat(b, qb))
+
+    def remove_image(self, img: int) -> None:
+        """Forget an image's matches and table (its features leave the tracks).
+
+        The union-find is rebuilt from the remaining matches once the removed images reach
+        a quarter of those with matches (amortized: its size stays bounded by the live ones).
+        """
+        for other in self.neighbors.pop(img, {}):
+            self.pairs.pop((min(img, other), max(img, other)), None)
+            self.neighbors.get(other, {}).pop(img, None)
+        self.neighbors[img] = {}
+        self.feat_lm[img] = np.full(0, -1, dtype=np.int64)
+        self._removed_since_rebuild += 1
+        live = sum(1 for v in self.neighbors.values() if v)
+        if self._removed_since_rebuild >= max(16, live // 4):
+            self._rebuild_components()
+
+    def _rebuild_components(self) -> None:
+        self.parent, self.members = {}, {}
+        for (a, b), idx in self.pairs.items():
+            for qa, qb in idx:
+                self._union(feat(a, qa), feat(b, qb))
+        self._removed_since_rebuild = 0
 
     def matches(self, a: int, b: int) -> np.ndarray:
         """Return the pair's matches, shape (M, 2), oriented from a to b."""

@@ -1,0 +1,65 @@
+"""Images placed from their priors alone, solved on their own outside iSAM2.
+
+A prior-only image has no landmark observation and no relative factor (those need a
+registered neighbour), so in the map its pose variable would be an island held by unary
+factors only: the weak tilt/height prior, the weighted x/y/yaw prior and the GPS. It is solved
+alone by Levenberg-Marquardt instead, which gives the optimum and marginal iSAM2 would give
+it, and stays out of the map: images that never register (or that revisit such a place on
+every pass) cost the map and its updates nothing, and one that registers later joins the map
+with its first and only variable.
+
+Its keypoints and matches stay, for that later registration, for the
+``prior_only_keep_images`` newest prior-only images; older ones keep their pose only (a
+vehicle passing again and again where nothing registers would otherwise grow the tracks by
+one image's matches per pass).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from cvdsfm_ros.core.mapping.incremental import Mapper, _Img
+
+LOG = logging.getLogger(__name__)
+
+_KEY = ga.pose_key(0)  # the one variable of the image's own problem
+
+
+def place(m: 'Mapper', img: '_Img') -> bool:
+    """Solve an image's pose from its priors: ``img.T_fixed`` and ``img.cov_fixed`` (body)."""
+    specs = m._weak_specs(img, _KEY) + m._add_prior_factors(img, _KEY, [], apply=False)
+    factors = ga.graph(m.builder.build(s) for s in specs)
+    try:
+        x = ga.batch_lm(factors, ga.values({_KEY: ga.pose3(m._prior_pose(img))}),
+                        m.cfg.batch_max_iterations)
+        img.T_fixed = ga.matrix(ga.value_of(x, _KEY))
+    except ga.GTSAM_ERRORS as e:
+        LOG.warning('image %s: its priors gave no pose (%s); placed at the prior',
+                    img.obs.image_id, ga.brief(e))
+        img.T_fixed = m._prior_pose(img)
+        x = ga.values({_KEY: ga.pose3(img.T_fixed)})
+    try:
+        img.cov_fixed = ga.marginal_of(factors, x, _KEY)
+    except ga.GTSAM_ERRORS + (np.linalg.LinAlgError,):
+        img.cov_fixed = None  # published as unknown
+    return True
+
+
+def keep(m: 'Mapper', img: '_Img') -> None:
+    """Count a new prior-only image among those whose features stay; drop the oldest's."""
+    m._prior_only_data[img.idx] = None
+    while len(m._prior_only_data) > m.cfg.prior_only_keep_images:
+        idx, _ = m._prior_only_data.popitem(last=False)
+        m.tracks.remove_image(idx)
+        m.by_idx[idx].obs.keypoints = np.zeros((0, 2))
+
+
+def joined(m: 'Mapper', img: '_Img') -> None:
+    """Stop counting a prior-only image that registered."""
+    m._prior_only_data.pop(img.idx, None)
