@@ -84,9 +84,11 @@ def test_launch_names_the_node_that_dies():
 
 def test_feature_matcher_keeps_a_bounded_number_of_images():
     """The earlier images for pair selection are capped; the oldest go first, reported once."""
-    from cvdsfm_ros.nodes.feature_matcher import _Seen, _SeenImages
+    from cvdsfm_ros.core.features.frontend import FrontImage
+    from cvdsfm_ros.nodes.feature_matcher import _SeenImages
     seen = _SeenImages(3)
-    first = [seen.add(_Seen(f'v/{i}', 'v', None, None, None)) for i in range(6)]
+    first = [seen.add(FrontImage(f'v/{i}', 'v', 'ground', None, None, None, None))
+             for i in range(6)]
     assert first == [False, False, False, True, False, False]
     assert [s.image_id for s in seen.snapshot()] == ['v/3', 'v/4', 'v/5']
     assert len(seen) == 3 and seen.forgotten == 3

@@ -406,6 +406,11 @@ def _real_frame(i: int, r: Dict[str, str], enu: np.ndarray, intr: Optional[Intri
             break
     stamp = _stamp_from_datetime(r.get('datetime', ''))
     stamp_ns = stamp if stamp is not None else i * 1_000_000_000
+    # gimbal attitude (DJI convention: pitch -90 = nadir), the input a real gimbal/IMU gives
+    pitch = _opt(r, 'xmp_GimbalPitchDegree')
+    roll = _opt(r, 'xmp_GimbalRollDegree')
     return Frame(name=r['image'], kind=AERIAL if aerial else GROUND, vehicle=vehicle,
                  stamp_ns=stamp_ns, intrinsics=intr, gt_enu_m=np.array(enu, float),
-                 heading_rad=yaw, altitude_agl_m=rel if aerial else None)
+                 heading_rad=yaw, altitude_agl_m=rel if aerial else None,
+                 pitch_deg=pitch, roll_deg=roll if pitch is not None else None,
+                 camera_height_m=rel)

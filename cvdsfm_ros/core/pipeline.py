@@ -63,16 +63,9 @@ class ImageInput:
     heading_rad: Optional[float] = None
     heading_sigma_rad: Optional[float] = None
     altitude_agl_m: Optional[float] = None
-
-
-def view_direction(kind: str, heading_rad: Optional[float]) -> Optional[np.ndarray]:
-    """Return a rough optical axis in ENU from the kind and a heading, for pair selection."""
-    if heading_rad is None:
-        return None
-    horizontal = np.array([np.cos(heading_rad), np.sin(heading_rad), 0.0])
-    if kind == 'aerial':  # mostly downwards: the horizontal part matters less
-        return 0.4 * horizontal + np.array([0.0, 0.0, -1.0])
-    return horizontal
+    pitch_deg: Optional[float] = None  # gimbal / IMU: optical-axis elevation (-90 = nadir)
+    roll_deg: Optional[float] = None
+    camera_height_m: Optional[float] = None  # above the ground under it (ground vehicles)
 
 
 def crop_request(centre_xy: Optional[np.ndarray], sigma_m: Optional[float], m_per_px: float,
@@ -201,9 +194,10 @@ class LocalizationPipeline:
             from cvdsfm_ros.core.tiles import GeoRaster
             self.raster = GeoRaster(raster_path, frame)
             self.estimator = get_estimator(config.crossview_estimator, crossview_config)
-        self.seen: List[Any] = []
         self.feats: Dict[str, Any] = {}
-        self.K: Dict[str, Optional[np.ndarray]] = {}  # noqa: N815
+        from cvdsfm_ros.core.features.frontend import FrontEnd
+        self.front = FrontEnd(self.features, self.pair_cfg, feature_config)
+        self.front_images: List[Any] = []  # FrontImage of every image, arrival order
         self.priors: Dict[str, Any] = {}
         self.timings_s: Dict[str, List[float]] = {'features': [], 'matching': [],
                                                   'crossview': [], 'mapper': []}
@@ -234,17 +228,18 @@ class LocalizationPipeline:
         An error of the cross-view estimator costs the image its cross-view prior only (it is
         recorded in :attr:`failures`); any other error propagates (the image is not added).
         """
-        from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
-        from cvdsfm_ros.core.features.verify import verify_matches
         from cvdsfm_ros.core.mapping import ImageObservation
         t0 = time.perf_counter()
-        feats = features if features is not None else self.features.extract(item.image)
+        K = item.intrinsics.K if item.intrinsics is not None else None  # noqa: N806
+        fi = self.front.image(item.image_id, item.vehicle, item.kind, item.image, K, None,
+                              item.heading_rad, self._attitude(item), features)
+        feats = fi.features
         self.timings_s['features'].append(time.perf_counter() - t0)
         h, w = item.image.shape[:2] if item.image is not None else feats.image_size[::-1]
         self.mapper.add_image(ImageObservation(
             image_id=item.image_id, vehicle=item.vehicle, kind=item.kind,
             stamp_ns=item.stamp_ns, intrinsics=item.intrinsics, width_px=w, height_px=h,
-            keypoints=np.asarray(feats.keypoints, float), altitude_agl_m=item.altitude_agl_m))
+            keypoints=fi.keypoints, altitude_agl_m=item.altitude_agl_m))
         t0 = time.perf_counter()
         if estimate is None:
             try:
@@ -267,33 +262,35 @@ class LocalizationPipeline:
             self.mapper.add_prior(prior)
             self.priors[item.image_id] = estimate
         t0 = time.perf_counter()
-        position = None
-        if prior is not None:
-            position = np.array([prior.x_m, prior.y_m, 0.0])
-        cand = PairCandidate(item.image_id, position, view_direction(item.kind, item.heading_rad))
-        chosen = select_pairs(cand, self.seen, k_max=self.pair_cfg.k_max,
-                              max_distance_m=self.pair_cfg.max_distance_m,
-                              max_view_angle_deg=self.pair_cfg.max_view_angle_deg)
-        K = item.intrinsics.K if item.intrinsics is not None else None  # noqa: N806
-        for other in chosen:
-            m = self.features.match(self.feats[other], feats)
-            if len(m.indices) == 0:
-                continue
-            v = verify_matches(self.feats[other].keypoints, feats.keypoints, m,
-                               K_a=self.K[other], K_b=K)
-            if v.num_inliers > 0:
-                self.mapper.add_matches(other, item.image_id, np.asarray(m.indices),
-                                        np.asarray(v.inliers, bool))
+        if prior is not None:  # pairs by the prior's position (the cross-view estimate or GPS)
+            fi.position_m = np.array([prior.x_m, prior.y_m, 0.0])
+        for pm in self.front.match(fi, self.front_images):
+            self.mapper.add_matches(pm.other, item.image_id, np.asarray(pm.matches.indices),
+                                    np.asarray(pm.verification.inliers, bool))
         self.timings_s['matching'].append(time.perf_counter() - t0)
-        self.seen.append(cand)
+        self.front_images.append(fi)
         self.feats[item.image_id] = feats
-        self.K[item.image_id] = K
         if not step:
             return None
         t0 = time.perf_counter()
         result = self.mapper.step()
         self.timings_s['mapper'].append(time.perf_counter() - t0)
         return result
+
+    def _attitude(self, item: ImageInput) -> Any:
+        """Return the camera's tilt and height above the ground where known, else None."""
+        from cvdsfm_ros.core.features.frontend import Attitude
+        if item.pitch_deg is None:
+            return None
+        if item.kind == 'aerial':
+            height = item.altitude_agl_m
+            if height is None and item.gps_enu_m is not None and len(item.gps_enu_m) >= 3:
+                height = self.terrain.height_above(item.gps_enu_m)
+        else:
+            height = item.camera_height_m or self.mapper.cfg.ground_camera_height_m
+        if height is None:
+            return None
+        return Attitude(float(item.pitch_deg), float(item.roll_deg or 0.0), float(height))
 
     def finish(self, extra_steps: int = 3) -> None:
         """Give waiting images more chances once everything has arrived."""

@@ -77,6 +77,11 @@ class Frame:
     heading_rad: Optional[float] = None
     heading_sigma_rad: Optional[float] = None
     altitude_agl_m: Optional[float] = None
+    # Camera attitude to gravity from a gimbal / IMU (optical-axis elevation, -90 = nadir;
+    # roll about it) and the camera's height above the ground under it; None: unknown.
+    pitch_deg: Optional[float] = None
+    roll_deg: Optional[float] = None
+    camera_height_m: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:

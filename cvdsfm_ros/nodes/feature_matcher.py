@@ -9,7 +9,6 @@ with their inlier count, because the mapper's prior weights depend on it.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import threading
 from typing import Any, Deque, List, Optional
 
@@ -28,18 +27,6 @@ from cvdsfm_ros.nodes.worker import BoundedWorker
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
 
 
-@dataclasses.dataclass
-class _Seen:
-    """What the node keeps of an earlier image for pair selection and matching."""
-
-    image_id: str
-    vehicle: str
-    features: Any
-    K: Optional[np.ndarray]  # noqa: N815
-    position_m: Optional[np.ndarray]
-    view_direction: Optional[np.ndarray] = None
-
-
 class _SeenImages:
     """The earlier images candidate for pairs: at most ``capacity``, the oldest forgotten first.
 
@@ -49,17 +36,17 @@ class _SeenImages:
     """
 
     def __init__(self, capacity: int) -> None:
-        self.items: Deque[_Seen] = collections.deque(maxlen=int(capacity))
+        self.items: Deque[Any] = collections.deque(maxlen=int(capacity))
         self.forgotten = 0
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def snapshot(self) -> List[_Seen]:
+    def snapshot(self) -> List[Any]:
         """Return the kept images, oldest first."""
         return list(self.items)
 
-    def add(self, seen: _Seen) -> bool:
+    def add(self, seen: Any) -> bool:
         """Keep ``seen``, forgetting the oldest when full; True on the first image forgotten."""
         full = len(self.items) == self.items.maxlen
         self.items.append(seen)
@@ -97,6 +84,8 @@ class FeatureMatcher(Node):
             self.feature_cfg = declare_config(self, FeatureConfig, 'features.')
             self.pair_cfg = declare_config(self, PairConfig, 'pairs.')
             self.pipeline = get_pipeline(self.cfg.preset, self.feature_cfg)
+            from cvdsfm_ros.core.features.frontend import FrontEnd
+            self.front = FrontEnd(self.pipeline, self.pair_cfg, self.feature_cfg)
         except ConfigError:  # a bad parameter value: the node refuses to start
             raise
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
@@ -133,9 +122,6 @@ class FeatureMatcher(Node):
         return decode_compressed(bytes(msg.data), msg.format)
 
     def _process(self, item: Any) -> None:
-        from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
-        from cvdsfm_ros.core.features.verify import verify_matches
-        from cvdsfm_ros.core.pipeline import view_direction
         vehicle, msg = item
         image = self._decode(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
@@ -143,44 +129,34 @@ class FeatureMatcher(Node):
         # the fix and heading of the image's instant (they may arrive just after it)
         fix = self.fixes.nearest(vehicle, stamp_ns, self.vehicles.heading_max_age_s, 0.2) or \
             self.fixes.latest(vehicle)
-        position = None if fix is None else fix.enu_m
         heading = self.headings.nearest(vehicle, stamp_ns)
-        direction = view_direction(self.kinds.get(vehicle, 'ground'),
-                                   None if heading is None else heading.yaw_rad)
-        feats = self.pipeline.extract(image)
         intr = self.inputs.intrinsics.get(vehicle)
         K = intr.K if intr is not None else None  # noqa: N806
-        self.features_pub.publish(self._features_msg(msg.header, iid, vehicle, feats))
+        fi = self.front.image(iid, vehicle, self.kinds.get(vehicle, 'ground'), image, K,
+                              None if fix is None else fix.enu_m,
+                              None if heading is None else heading.yaw_rad)
+        self.features_pub.publish(self._features_msg(msg.header, fi))
         with self.lock:
             earlier = self.seen.snapshot()
-        cands = [PairCandidate(s.image_id, s.position_m, s.view_direction) for s in earlier]
-        chosen = select_pairs(PairCandidate(iid, position, direction), cands,
-                              k_max=self.pair_cfg.k_max,
-                              max_distance_m=self.pair_cfg.max_distance_m,
-                              max_view_angle_deg=self.pair_cfg.max_view_angle_deg)
-        by_id = {s.image_id: s for s in earlier}
-        for other_id in chosen:
-            other = by_id[other_id]
-            m = self.pipeline.match(other.features, feats)
-            if len(m.indices) == 0:
-                continue
-            v = verify_matches(other.features.keypoints, feats.keypoints, m, K_a=other.K, K_b=K)
-            self.matches_pub.publish(self._matches_msg(msg.header, other_id, iid, m, v))
+        for pm in self.front.match(fi, earlier):
+            self.matches_pub.publish(self._matches_msg(msg.header, pm.other, iid, pm.matches,
+                                                       pm.verification))
         with self.lock:
-            first_forgotten = self.seen.add(_Seen(iid, vehicle, feats, K, position, direction))
+            first_forgotten = self.seen.add(fi)
         if first_forgotten:
             self.get_logger().info(f'keeping the newest {self.cfg.max_kept_images} images for '
                                    'pair selection: older ones are forgotten from now on')
 
-    def _features_msg(self, header: Any, iid: str, vehicle: str, feats: Any) -> Any:
+    def _features_msg(self, header: Any, fi: Any) -> Any:
         from cvdsfm_ros.msg import ImageFeatures
+        feats = fi.features
         out = ImageFeatures()
         out.header = header
-        out.image_id = iid
-        out.vehicle = vehicle
+        out.image_id = fi.image_id
+        out.vehicle = fi.vehicle
         out.extractor = feats.preset
         out.image_width, out.image_height = (int(v) for v in feats.image_size)
-        out.keypoints = np.asarray(feats.keypoints, np.float32).reshape(-1).tolist()
+        out.keypoints = np.asarray(fi.keypoints, np.float32).reshape(-1).tolist()
         out.scores = np.asarray(feats.scores, np.float32).tolist()
         desc = np.ascontiguousarray(feats.descriptors)
         out.descriptor_dim = int(desc.shape[1]) if desc.ndim == 2 else 0

@@ -64,3 +64,17 @@ class PairConfig:
     max_view_angle_deg: float = field(default=100.0, metadata={
         'help': 'largest angle between viewing directions (ground-to-aerial is ~90)',
         'min': 0.0, 'max': 180.0})
+    ground_plane_gsd_m: float = field(default=0.05, metadata={
+        'help': 'also match bird\'s-eye views (images rectified onto the ground plane by their '
+                'gimbal/IMU tilt and height) at this ground sampling distance, SIFT; '
+                '0 = off', 'min': 0.0, 'max': 1.0})
+    ground_plane_min_tilt_deg: float = field(default=20.0, metadata={
+        'help': 'bird\'s-eye views are matched for pairs in which one camera looks this far '
+                'or more from nadir (nadir pairs match well as they are)',
+        'min': 0.0, 'max': 90.0})
+    ground_plane_near_m: float = field(default=2.0, metadata={
+        'help': 'bird\'s-eye views: nearest ground kept, from the nadir point', 'min': 0.0})
+    ground_plane_far_m: float = field(default=15.0, metadata={
+        'help': 'bird\'s-eye views of ground cameras: farthest ground kept', 'min': 0.1})
+    ground_plane_aerial_far_m: float = field(default=30.0, metadata={
+        'help': 'bird\'s-eye views of aerial cameras: farthest ground kept', 'min': 0.1})
