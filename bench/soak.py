@@ -48,7 +48,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -76,6 +76,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='feature_matcher frames queued per vehicle (default 8, drop oldest)')
     p.add_argument('--max-kept-images', type=int, default=0,
                    help="feature_matcher's max_kept_images (default 0: the node's default)")
+    p.add_argument('--param', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                   help='a node parameter (repeatable), e.g. '
+                        'mapper.mapping.revisit_keep_images=50')
     p.add_argument('--loop-gap', type=float, default=1.0,
                    help='bag time between two passes, seconds (default 1)')
     p.add_argument('--startup-timeout-s', type=float, default=180.0,
@@ -90,12 +93,24 @@ def world_dir(out: Path) -> Path:
 
 
 def write_params(world: Path, out: Path, features: str, queue_size: int,
-                 max_kept_images: int = 0) -> Path:
-    """Write the graph's parameter file, with live-stream queueing and without map saving."""
+                 max_kept_images: int = 0, extra: Sequence[str] = ()) -> Path:
+    """Write the graph's parameter file, with live-stream queueing and without map saving.
+
+    ``extra``: ``NODE.PARAM=VALUE`` items (YAML values), e.g.
+    ``mapper.mapping.revisit_keep_images=50``.
+    """
+    import yaml
     fm: Dict[str, Any] = {'queue_size': int(queue_size), 'drop_policy': 'drop_oldest'}
     if max_kept_images > 0:
         fm['max_kept_images'] = int(max_kept_images)
-    return graph_params(world, features, out / 'soak_params.yaml', {'feature_matcher': fm})
+    overrides: Dict[str, Dict[str, Any]] = {'feature_matcher': fm}
+    for item in extra:
+        key, sep, value = item.partition('=')
+        node, dot, name = key.partition('.')
+        if not (sep and dot and node and name):
+            raise SystemExit(f'--param {item!r}: expected NODE.PARAM=VALUE')
+        overrides.setdefault(node, {})[name] = yaml.safe_load(value)
+    return graph_params(world, features, out / 'soak_params.yaml', overrides)
 
 
 def rss_mb(pid: int) -> float:
@@ -203,7 +218,8 @@ def run(args: argparse.Namespace) -> int:
     os.environ['PYTHONPATH'] = os.pathsep.join(
         [str(REPO)] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p])
     world = world_dir(out)
-    params = write_params(world, out, args.features, args.queue_size, args.max_kept_images)
+    params = write_params(world, out, args.features, args.queue_size, args.max_kept_images,
+                          args.param)
     log_path = out / 'soak_nodes.log'
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

@@ -16,6 +16,11 @@ uint32 landmarks
 float64 mean_reprojection_error_px
 # Wall time of the last optimizer update, seconds.
 float64 last_update_s
+# Seconds from an image's features reaching the mapper to its first published pose, median and
+# 95th percentile over the newest 500 posed images (NaN before the first). /diagnostics also
+# gives them counted from the image stamps.
+float64 latency_p50_s
+float64 latency_p95_s
 # Inputs dropped as bad (features, matches, priors, fixes), and unexpected internal errors
 # (each logged with its traceback, once per kind); both stay 0 on clean data.
 uint32 inputs_rejected

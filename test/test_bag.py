@@ -559,6 +559,26 @@ def test_cli_play_byte_identical_in_order(tmp_path: Path, storage: str) -> None:
         assert got[topic] == datas, topic
 
 
+def test_cli_play_waits_for_the_named_nodes_only(tmp_path: Path) -> None:
+    """A subscriber not among --wait-for-nodes does not start the playback; a named one does."""
+    rows = write_bag(tmp_path / 'bag', 'mcap', own=False)
+    with BagReader(tmp_path / 'bag') as r:
+        types = {t.name: t.msgtype for t in r.topics}
+    expect = {t: [dds_padded(d) for tt, _, d in rows if tt == t] for t in types}
+    got, proc = _replay(tmp_path / 'bag', types, expect,
+                        ['--rate', '5', '--wait-for-subscribers', '2',
+                         '--wait-for-nodes', 'not_running_node'])
+    assert proc.returncode == 0, proc.stderr
+    assert 'playing without subscribers on' in proc.stderr
+    assert 'node not_running_node' in proc.stderr
+    got, proc = _replay(tmp_path / 'bag', types, expect,
+                        ['--rate', '5', '--wait-for-nodes', 'test_listener'])
+    assert proc.returncode == 0, proc.stderr
+    assert 'playing without subscribers' not in proc.stderr
+    for topic, datas in expect.items():
+        assert got[topic] == datas, topic
+
+
 @pytest.mark.slow
 def test_cli_play_remap_include_exclude(tmp_path: Path) -> None:
     """Included topics come out renamed, excluded ones not at all, unknown types skipped."""

@@ -293,3 +293,24 @@ def test_tf_resolves_map_to_base_link_through_odom(replay):
         # and map -> odom turns by the odometry's drift (its translation carries the pose's
         # own error times the lever arm to the odometry origin)
         assert abs(np.degrees(rpy_of_matrix(T[:3, :3])[2]) - ODOM_IN_MAP_YAW_DEG) < 10.0
+
+
+def test_latency_counts_each_image_once_from_arrival_and_from_stamp():
+    """First pose only; stamp-based figures outside 0-600 s (replay vs wall clock) left out."""
+    import math
+
+    from cvdsfm_ros.nodes.health import Latency
+    lat = Latency(keep=3)
+    assert all(math.isnan(v) for v in lat.summary().values())
+    for k in range(5):
+        lat.arrived(f'v/{k}', stamp_ns=k * 10 ** 9, now_s=100.0 + k)
+    lat.posed('v/0', now_s=101.5, ros_now_ns=int(2.5e9))  # 1.5 s after arrival, 2.5 s after stamp
+    lat.posed('v/0', now_s=150.0, ros_now_ns=int(60e9))  # a refinement: not counted
+    lat.posed('v/1', now_s=103.0, ros_now_ns=int(1e12))  # stamp 1000 s old: arrival only
+    lat.posed('unknown', now_s=1.0, ros_now_ns=0)
+    s = lat.summary()
+    assert s['latency_p50_s'] == 1.75 and abs(s['latency_p95_s'] - 1.975) < 1e-9
+    assert s['latency_from_stamp_p50_s'] == 2.5
+    for k in range(2, 5):
+        lat.posed(f'v/{k}', now_s=110.0, ros_now_ns=0)
+    assert len(lat.from_arrival_s) == 3 and not lat.pending  # the newest three only

@@ -139,7 +139,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             print('[demo] replaying the world bag in real time', flush=True)
             play = subprocess.run(_cli('play', str(world / 'bag_mcap'), '--rate', str(args.rate),
-                                       '--wait-for-subscribers', '20', '--start-delay', '3'),
+                                       '--wait-for-subscribers', '20', '--wait-for-nodes',
+                                       'feature_matcher', 'cross_view_prior', 'mapper',
+                                       '--start-delay', '3'),
                                   env=env)
             if play.returncode != 0:
                 raise CliError(f'replay failed with status {play.returncode}')

@@ -13,7 +13,6 @@ from pathlib import Path
 
 from cvdsfm_ros.cli import CliError
 
-HELP = 'score estimated poses against ground truth (paper metrics and more)'
 logger = logging.getLogger(__name__)
 
 

@@ -19,7 +19,6 @@ import numpy as np
 
 from cvdsfm_ros.cli import CliError
 
-HELP = 'register one image against a satellite GeoTIFF'
 NO_ESTIMATE = 3
 
 

@@ -11,8 +11,6 @@ import numpy as np
 
 from cvdsfm_ros.cli import CliError
 
-HELP = 'extract and match features between two images'
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``cvdsfm match``."""

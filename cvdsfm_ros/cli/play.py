@@ -9,8 +9,6 @@ from typing import List, Optional
 
 from cvdsfm_ros.cli import CliError
 
-HELP = 'replay a rosbag2 (sqlite3 or MCAP) into live topics'
-
 
 def find_fastdds_profile() -> Optional[Path]:
     """Return the package's Fast DDS profile (source tree or install), if there is one."""
@@ -56,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--qos-depth', type=int, default=100, help='publisher queue depth')
     parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
                         help='wait up to S seconds until every topic has a subscriber')
+    parser.add_argument('--wait-for-nodes', nargs='+', default=[], metavar='NODE',
+                        help='with --wait-for-subscribers: only these nodes\' subscriptions '
+                        'count, and each must subscribe to some played topic')
     parser.add_argument('--start-delay', type=float, default=0.0, metavar='S',
                         help='wait S seconds after creating the publishers')
     parser.add_argument('--max-message-bytes', type=int, default=0, metavar='N',
@@ -87,7 +88,7 @@ def parameter_overrides(args: argparse.Namespace) -> List['object']:
         Parameter('loop_gap_s', t.DOUBLE, float(args.loop_gap)),
         Parameter('max_message_bytes', t.INTEGER, int(args.max_message_bytes)),
     ]
-    for name in ('topics', 'exclude', 'remap'):
+    for name in ('topics', 'exclude', 'remap', 'wait_for_nodes'):
         values = list(getattr(args, name))
         if values:  # an empty list override would arrive as a BYTE_ARRAY
             out.append(Parameter(name, t.STRING_ARRAY, values))

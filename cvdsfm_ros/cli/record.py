@@ -18,7 +18,6 @@ from typing import Any, Dict, List, Sequence, Tuple
 from cvdsfm_ros.cli import CliError
 from cvdsfm_ros.cli.play import use_fastdds_profile
 
-HELP = 'record topics to an MCAP bag'
 
 # rosbag2's spelling of an infinite QoS duration.
 _INFINITE = (2147483647, 4294967295)

@@ -9,8 +9,6 @@ from pathlib import Path
 
 from cvdsfm_ros.cli import CliError
 
-HELP = 'render a synthetic multi-altitude world with exact ground truth'
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``cvdsfm synth``."""

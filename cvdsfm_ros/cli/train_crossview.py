@@ -7,8 +7,6 @@ from pathlib import Path
 
 from cvdsfm_ros.cli import CliError
 
-HELP = 'train the learned cross-view model on synthetic worlds'
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the options of ``cvdsfm train-crossview``."""

@@ -318,16 +318,34 @@ class BagPlayer(Node):
             self._last_progress = line
 
     # -------------------------------------------------------------------------------------
+    def _subscribers(self, topic: str) -> set:
+        """Names of the nodes subscribed to a played topic (those of wait_for_nodes)."""
+        wanted = set(self.config.wait_for_nodes)
+        names = {i.node_name for i in self.get_subscriptions_info_by_topic(topic)}
+        return names & wanted if wanted else names
+
+    def _missing(self) -> List[str]:
+        """Topics without (wanted) subscribers, and wanted nodes subscribed to none."""
+        if not self.config.wait_for_nodes:
+            return [t for t, p in self._bag_pubs.items() if p.get_subscription_count() == 0]
+        subs = {t: self._subscribers(t) for t in self._bag_pubs}
+        seen = set().union(*subs.values()) if subs else set()
+        return [t for t, n in subs.items() if not n] + \
+            [f'node {n}' for n in self.config.wait_for_nodes if n not in seen]
+
     def _wait_for_subscribers(self) -> None:
-        """Wait until every publisher has a subscriber, or the configured time has passed."""
+        """Wait until every publisher has a subscriber, or the configured time has passed.
+
+        With ``wait_for_nodes``, only those nodes' subscriptions count (a monitor that joined
+        first does not start the playback) and each of them must subscribe to some topic.
+        """
         deadline = time.monotonic() + self.config.wait_for_subscribers_s
         while not self._stop.is_set() and time.monotonic() < deadline:
-            if all(p.get_subscription_count() > 0 for p in self._bag_pubs.values()):
+            if not self._missing():
                 return
-            self._stop.wait(0.01)
+            self._stop.wait(0.05)
         if self.config.wait_for_subscribers_s > 0 and not self._stop.is_set():
-            missing = [t for t, p in self._bag_pubs.items() if p.get_subscription_count() == 0]
-            self.get_logger().warning(f'playing without subscribers on {missing}')
+            self.get_logger().warning(f'playing without subscribers on {self._missing()}')
 
     def _run(self) -> None:
         """Playback thread body."""

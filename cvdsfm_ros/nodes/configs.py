@@ -250,6 +250,9 @@ class BagPlayerNodeConfig:
     clock: bool = _f(True, 'publish /clock for use_sim_time')
     wait_for_subscribers_s: float = _f(0.0, 'wait this long for subscribers before playing',
                                        min=0.0, max=600.0)
+    wait_for_nodes: Tuple[str, ...] = _f((), 'while waiting, count only subscriptions of these '
+                                             'nodes (names; empty: any subscriber), and wait '
+                                             'until each of them subscribes to a played topic')
 
 
 # Core configs that nodes declare under a prefix: (prefix, module, class name).

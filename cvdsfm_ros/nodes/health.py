@@ -84,3 +84,49 @@ def worker_values(worker: Any) -> Dict[str, Any]:
             'queue_depth': worker.depth(), 'queue_capacity_per_stream': worker.capacity,
             'drop_policy': worker.drop_policy, 'median_step_s': worker.median_duration_s(),
             'dropped_by_stream': dict(worker.dropped_by_stream)}
+
+
+class Latency:
+    """Per image, the seconds to its first pose, over the newest ``keep`` posed images.
+
+    Counted from its features reaching the node, and from its stamp (ROS time: meaningful live
+    and on a replay with /clock; values outside 0-600 s, a replay against the wall clock, are
+    not counted).
+    """
+
+    def __init__(self, keep: int = 500, max_pending: int = 10000) -> None:
+        """Keep the figures of the newest ``keep`` images; forget unposed ones beyond."""
+        import collections
+        self.pending: 'collections.OrderedDict[str, Tuple[float, int]]' = \
+            collections.OrderedDict()
+        self.max_pending = int(max_pending)
+        self.from_arrival_s: 'collections.deque[float]' = collections.deque(maxlen=keep)
+        self.from_stamp_s: 'collections.deque[float]' = collections.deque(maxlen=keep)
+
+    def arrived(self, image_id: str, stamp_ns: int, now_s: float) -> None:
+        """Note an image's arrival (``now_s`` monotonic)."""
+        self.pending[image_id] = (now_s, int(stamp_ns))
+        while len(self.pending) > self.max_pending:
+            self.pending.popitem(last=False)
+
+    def posed(self, image_id: str, now_s: float, ros_now_ns: int) -> None:
+        """Note a published pose; only an image's first one counts."""
+        got = self.pending.pop(image_id, None)
+        if got is None:
+            return
+        self.from_arrival_s.append(now_s - got[0])
+        since_stamp = (ros_now_ns - got[1]) * 1e-9
+        if 0.0 <= since_stamp <= 600.0:
+            self.from_stamp_s.append(since_stamp)
+
+    @staticmethod
+    def _pct(values: Any, q: float) -> float:
+        import numpy as np
+        return float(np.percentile(list(values), q)) if len(values) else float('nan')
+
+    def summary(self) -> Dict[str, float]:
+        """Return p50 / p95 of both figures (NaN before the first pose)."""
+        return {'latency_p50_s': self._pct(self.from_arrival_s, 50),
+                'latency_p95_s': self._pct(self.from_arrival_s, 95),
+                'latency_from_stamp_p50_s': self._pct(self.from_stamp_s, 50),
+                'latency_from_stamp_p95_s': self._pct(self.from_stamp_s, 95)}

@@ -26,7 +26,7 @@ from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_
                                      declare_config, image_id, ns_to_stamp, run_node,
                                      stamp_to_ns, subscribe_vehicle_sensors, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
-from cvdsfm_ros.nodes.health import Diagnostics, Report
+from cvdsfm_ros.nodes.health import Diagnostics, Latency, Report
 from cvdsfm_ros.nodes.inputs import VehicleInputs, features_problem
 from cvdsfm_ros.nodes.nav_output import (NavGate, OdomBuffer, inflation_to_gate, odometry_matrix,
                                          transform_msg)
@@ -79,6 +79,7 @@ class MapperNode(Node):
         self.stamps: Dict[str, int] = {}
         self.vehicle_of: Dict[str, str] = {}
         self.nav_gate = NavGate()
+        self.latency = Latency()
         self.image_fix: Dict[str, Any] = {}  # each image's GNSS fix, for the nav gate
         self.odom = OdomBuffer()
         self.nav_no_odom = 0
@@ -171,6 +172,7 @@ class MapperNode(Node):
         with self.lock:
             self.stamps[msg.image_id] = obs.stamp_ns
             self.vehicle_of[msg.image_id] = vehicle
+            self.latency.arrived(msg.image_id, obs.stamp_ns, time.monotonic())
             self.mapper.add_image(obs)
             self.dirty = True
             fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
@@ -292,7 +294,9 @@ class MapperNode(Node):
         from cvdsfm_ros.msg import CameraPose
         ids = [i for i in (list(changed) if changed else list(poses))
                if poses.get(i) is not None and i in self.stamps]
+        now_s, ros_now_ns = time.monotonic(), self.get_clock().now().nanoseconds
         for iid in ids:
+            self.latency.posed(iid, now_s, ros_now_ns)
             p = poses[iid]
             vehicle = self.vehicle_of.get(iid, '')
             msg = CameraPose()
@@ -421,6 +425,8 @@ class MapperNode(Node):
             s.images_registered = int(st.get('registered', 0))
             s.images_prior_only = int(st.get('prior_only', 0))
             s.images_localized = int(st.get('localized', 0))
+            lat = self.latency.summary()
+            s.latency_p50_s, s.latency_p95_s = lat['latency_p50_s'], lat['latency_p95_s']
             s.images_rejected = int(st.get('rejected', 0))
             s.images_waiting = int(st.get('waiting', 0))
             s.landmarks = int(st.get('landmarks', 0))
@@ -447,7 +453,8 @@ class MapperNode(Node):
                       nav_covariance_inflated=self.nav_inflated,
                       nav_without_odometry=self.nav_no_odom,
                       rejected_by_reason=self.rejects.snapshot(),
-                      last_error=self.errors.last or st.get('last_error') or 'none')
+                      last_error=self.errors.last or st.get('last_error') or 'none',
+                      **self.latency.summary())
         rising = {'rejected': self.rejects.total,
                   'errors': int(st.get('errors', 0)) + self.errors.total,
                   'gtsam_failures': int(st.get('gtsam_failures', 0))}

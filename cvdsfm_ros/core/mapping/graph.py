@@ -122,7 +122,6 @@ class Graph:
             self._far = (np.r_[[rot] * 3, [far_translation_m] * 3], np.full(3, far_translation_m))
         self.num_proj: Dict[int, int] = {}  # pose key -> number of projection specs
         self.touched: Set[int] = set()  # keys of factors added / removed (cleared by the user)
-        self.num_far_relinearized = 0
         self.held = False  # some variable was held at a stale linearization point
         self.num_held = 0  # keys held, summed over updates
         self.version = 0  # counts iSAM2 changes (updates, rebuilds)
@@ -444,7 +443,6 @@ class Graph:
                 continue
             small = np.all(np.abs(np.asarray(delta.vector(ks)).reshape(-1, dim)) <= th, axis=1)
             held += [k for k, ok in zip(ks, small) if ok and k not in local]
-            self.num_far_relinearized += int((~small).sum())
             LOG.debug('relinearization: %d %s keys over the far threshold, %d local',
                       int((~small).sum()), 'pose' if dim == 6 else 'landmark', len(local))
         out = gtsam.KeyList()

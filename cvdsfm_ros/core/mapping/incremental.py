@@ -1232,14 +1232,6 @@ class Mapper:
         e[~(z > 0)] = np.inf
         return e
 
-    def _reproj_error(self, s: FactorSpec) -> float:
-        img = self.by_idx[s.data['img']]
-        P = projection_matrix(self._K(img), self.graph.pose(s.keys[0]))
-        p, z = project(P, self.graph.point(s.keys[1])[None])
-        if z[0] <= 0:
-            return float('inf')
-        return float(np.linalg.norm(p[0] - np.array(s.data['uv'])))
-
     # ------------------------------------------------------------------ prior-only
     def _place_prior_only(self, res: StepResult) -> None:
         """Images that could not register but have a prior are placed from it alone.
