@@ -209,15 +209,21 @@ class LocalizationPipeline:
         if self.estimator is None:
             return None
         use = self.cfg.use_gps and item.gps_enu_m is not None
-        altitude = item.altitude_agl_m
-        if altitude is None and use and item.kind == 'aerial' and len(item.gps_enu_m) >= 3:
-            altitude = self.terrain.height_above(item.gps_enu_m)
         return estimate_prior(
             self.estimator, lambda c, s: crop_for(self.raster, c, s, self.cfg), item.image,
             item.intrinsics, item.kind,
             np.asarray(item.gps_enu_m[:2], float) if use else None,
             item.gps_sigma_m if use else None, item.heading_rad, item.heading_sigma_rad,
-            altitude)
+            self._altitude_agl(item))
+
+    def _altitude_agl(self, item: ImageInput) -> Optional[float]:
+        """Return a drone's height above the terrain: its own, else its used GPS over it."""
+        if item.altitude_agl_m is not None or item.kind != 'aerial':
+            return item.altitude_agl_m
+        gps = item.gps_enu_m
+        if self.cfg.use_gps and gps is not None and len(gps) >= 3:
+            return self.terrain.height_above(gps)
+        return None
 
     def process(self, item: ImageInput, step: bool = True, features: Any = None,
                 estimate: Any = None) -> Any:
@@ -283,9 +289,7 @@ class LocalizationPipeline:
         if item.pitch_deg is None:
             return None
         if item.kind == 'aerial':
-            height = item.altitude_agl_m
-            if height is None and item.gps_enu_m is not None and len(item.gps_enu_m) >= 3:
-                height = self.terrain.height_above(item.gps_enu_m)
+            height = self._altitude_agl(item)
         else:
             height = item.camera_height_m or self.mapper.cfg.ground_camera_height_m
         if height is None:
