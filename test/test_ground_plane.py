@@ -204,4 +204,4 @@ def test_pipeline_adds_the_birds_eye_matches_of_a_ground_aerial_pair(scene):
         other = run(gsd, att)
         assert all(f.ground is None for f in other.front_images)
         assert len(other.mapper.images['a'].obs.keypoints) == len(
-            other.feats['a'].keypoints)
+            other.front_images[0].features.keypoints)

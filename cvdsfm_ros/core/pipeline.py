@@ -194,7 +194,6 @@ class LocalizationPipeline:
             from cvdsfm_ros.core.tiles import GeoRaster
             self.raster = GeoRaster(raster_path, frame)
             self.estimator = get_estimator(config.crossview_estimator, crossview_config)
-        self.feats: Dict[str, Any] = {}
         from cvdsfm_ros.core.features.frontend import FrontEnd
         self.front = FrontEnd(self.features, self.pair_cfg, feature_config)
         self.front_images: List[Any] = []  # FrontImage of every image, arrival order
@@ -275,7 +274,6 @@ class LocalizationPipeline:
                                     np.asarray(pm.verification.inliers, bool))
         self.timings_s['matching'].append(time.perf_counter() - t0)
         self.front_images.append(fi)
-        self.feats[item.image_id] = feats
         if not step:
             return None
         t0 = time.perf_counter()

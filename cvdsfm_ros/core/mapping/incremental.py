@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Dict, Hashable, List, Optional, Set, Tuple
 
@@ -166,9 +167,10 @@ class Mapper:
         self.num_rejected = 0
         self.num_merged = 0  # duplicate landmarks merged into another
         self.num_registrations = 0
-        self.num_localized = 0
-        self._loc_data = rv.new_table()  # localized images whose keypoint tables are kept
-        self._prior_only_data = rv.new_table()  # prior-only images whose features are kept
+        # localized / prior-only images whose keypoint tables are kept (ordered sets, oldest
+        # first; see revisits and prior_only)
+        self._loc_data: 'OrderedDict[int, None]' = OrderedDict()
+        self._prior_only_data: 'OrderedDict[int, None]' = OrderedDict()
         self.last_update_s = 0.0
         self._reported: Dict[Hashable, np.ndarray] = {}
         # pose key -> body-frame marginal, recomputed a few per step: first the stale ones

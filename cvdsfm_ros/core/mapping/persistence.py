@@ -155,7 +155,7 @@ def _write(m, d: Path, extra: Optional[Mapping[str, Any]]) -> None:
             'alignment': None if m.alignment is None else
             [m.alignment[0], m.alignment[1].tolist(), m.alignment[2].tolist()],
             'next_slot': m.next_slot, 'next_lm': m.next_lm, 'num_rejected': m.num_rejected,
-            'num_registrations': m.num_registrations, 'num_localized': m.num_localized,
+            'num_registrations': m.num_registrations,
             'localized_tables': list(m._loc_data), 'prior_only_kept': list(m._prior_only_data),
             'num_pieces': m.num_pieces, 'num_merged': m.num_merged,
             'init_tried': [[a, b, n] for (a, b), n in m._init_tried.items()],
@@ -405,7 +405,6 @@ def _build(meta: dict, arr: _Arrays, config: Optional[MapperConfig]):
     m.next_slot, m.next_lm = meta['next_slot'], meta['next_lm']
     m.num_rejected, m.num_registrations = meta['num_rejected'], meta['num_registrations']
     m.num_pieces = int(meta.get('num_pieces', 0))  # the rest: absent in older maps
-    m.num_localized = int(meta.get('num_localized', 0))
     for idx in meta.get('localized_tables', []):
         t = np.asarray(arr[f'loc_{idx}'], np.int64).reshape(-1, 2)
         m.tracks.feat_lm[int(idx)][t[:, 0]] = t[:, 1]

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.mapping.revisits import keep_newest
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from cvdsfm_ros.core.mapping.incremental import Mapper, _Img
@@ -54,10 +55,7 @@ def place(m: 'Mapper', img: '_Img') -> bool:
 def keep(m: 'Mapper', img: '_Img') -> None:
     """Count a new prior-only image among those whose features stay; drop the oldest's."""
     m._prior_only_data[img.idx] = None
-    while len(m._prior_only_data) > m.cfg.prior_only_keep_images:
-        idx, _ = m._prior_only_data.popitem(last=False)
-        m.tracks.remove_image(idx)
-        m.by_idx[idx].obs.keypoints = np.zeros((0, 2))
+    keep_newest(m, m._prior_only_data, m.cfg.prior_only_keep_images)
 
 
 def joined(m: 'Mapper', img: '_Img') -> None:

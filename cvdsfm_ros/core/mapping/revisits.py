@@ -94,25 +94,20 @@ def localize(m: 'Mapper', img: '_Img', T: np.ndarray, q: np.ndarray,  # noqa: N8
     table[:] = -1
     table[q] = lm
     m._loc_data[img.idx] = None
-    m.num_localized += 1
     res.localized.append(img.obs.image_id)
-    forget_old(m)
+    keep_newest(m, m._loc_data, m.cfg.revisit_keep_images)
     return True
 
 
-def forget_old(m: 'Mapper') -> None:
-    """Keep the tables of the ``revisit_keep_images`` newest localized images; drop the rest."""
-    data: 'OrderedDict[int, None]' = m._loc_data
-    while len(data) > m.cfg.revisit_keep_images:
-        idx, _ = data.popitem(last=False)
-        release(m, m.by_idx[idx])
+def keep_newest(m: 'Mapper', kept: 'OrderedDict[int, None]', limit: int) -> None:
+    """Drop the keypoints, matches and tables of the oldest images of ``kept`` beyond ``limit``.
 
-
-def release(m: 'Mapper', img: '_Img') -> None:
-    """Drop a localized image's keypoints, matches and table (its pose stays)."""
-    m._loc_data.pop(img.idx, None)
-    m.tracks.remove_image(img.idx)
-    img.obs.keypoints = np.zeros((0, 2))
+    ``kept`` is an ordered set of image indices, oldest first; the images keep their poses.
+    """
+    while len(kept) > limit:
+        idx, _ = kept.popitem(last=False)
+        m.tracks.remove_image(idx)
+        m.by_idx[idx].obs.keypoints = np.zeros((0, 2))
 
 
 def pose(m: 'Mapper', img: '_Img', with_cov: bool):
@@ -129,8 +124,3 @@ def pose(m: 'Mapper', img: '_Img', with_cov: bool):
         return T, None
     Ad = ga.adjoint(np.linalg.inv(img.T_rel))  # noqa: N806 - anchor body -> image body
     return T, Ad @ c_anchor @ Ad.T + img.cov_rel
-
-
-def new_table() -> 'OrderedDict[int, None]':
-    """Return the ordered set of localized images whose tables are kept."""
-    return OrderedDict()
