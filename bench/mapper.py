@@ -41,6 +41,7 @@ sys.path[:0] = [str(REPO), str(REPO / 'test')]
 from cvdsfm_ros.core import config as cfgmod  # noqa: E402
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga  # noqa: E402
 from cvdsfm_ros.core.mapping import Mapper, MapperConfig  # noqa: E402
+from cvdsfm_ros.core.mapping import batch  # noqa: E402
 from cvdsfm_ros.core.mapping import priors as pr  # noqa: E402
 from test_mapping import feed, make_problem, position_errors  # noqa: E402
 
@@ -49,7 +50,7 @@ def batch_time(m: Mapper, seed: int = 0, max_iterations: int = 10):
     """Time one full LM bundle adjustment of the current problem from a perturbed start."""
     import gtsam
     rng = np.random.default_rng(seed)
-    g = m.graph.full_graph()
+    g = batch.full_graph(m.graph)
     init = gtsam.Values()
     est = m.graph.estimate
     for k in est.keys():

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO, child_env
-from cvdsfm_ros.core.mapping import Mapper, MapperConfig, persistence
+from cvdsfm_ros.core.mapping import Mapper, MapperConfig, map_folder, persistence
 from cvdsfm_ros.core.pipeline import gps_prior_observation
 from test_mapping import Problem, feed, make_problem
 
@@ -80,8 +80,10 @@ def test_round_trip_keeps_priors_matches_flags_and_poses(saved):
         o = img.obs
         img2 = m2.images[i]
         assert _prior_tuple(img2.prior) == _prior_tuple(img.prior), i
-        assert (img2.state, img2.slot, img2.prior_outlier) == \
-            (img.state, img.slot, img.prior_outlier)
+        assert (img2.state, img2.prior_outlier, img2.n_map_matches, img2.steps_waited,
+                img2.failed_at, img2.failed_reg, img2.anchor) == \
+            (img.state, img.prior_outlier, img.n_map_matches, img.steps_waited, img.failed_at,
+             img.failed_reg, img.anchor)
         assert (img2.obs.stamp_ns, img2.obs.vehicle) == (o.stamp_ns, o.vehicle)
     assert m2.images[3].prior.gps_enu_m is not None and m2.images[3].prior.confidence == 0.5
     assert {k: _prior_tuple(p) for k, p in m2.pending_priors.items()} == \
@@ -89,18 +91,25 @@ def test_round_trip_keeps_priors_matches_flags_and_poses(saved):
     assert [(a, b, idx.tolist()) for a, b, idx in m2.pending_matches] == \
         [(a, b, idx.tolist()) for a, b, idx in m.pending_matches]
     assert sorted(m2.tracks.pairs) == sorted(m.tracks.pairs)
-    assert (m2.num_pieces, m2.num_registrations, m2._init_tried) == \
-        (m.num_pieces, m.num_registrations, m._init_tried)
+    s, s2 = m.state, m2.state
+    assert (s2.num_pieces, s2.num_registrations, s2.init_tried, s2.num_merged,
+            s2.num_rejected, s2.steps, s2.obs.next_lm, s2.graph.store.next_id) == \
+        (s.num_pieces, s.num_registrations, s.init_tried, s.num_merged, s.num_rejected,
+         s.steps, s.obs.next_lm, s.graph.store.next_id)
+    assert s2.obs.tracks_of == s.obs.tracks_of
+    assert all(np.array_equal(s2.obs.lm_of[i], s.obs.lm_of[i]) for i in s.obs.lm_of)
+    assert not s2.obs.violations(s2.loc_kept)
+    assert sorted(s2.graph.specs) == sorted(s.graph.specs)
     before, after = m.poses(with_covariance=False), m2.poses(with_covariance=False)
     assert set(after) == set(before)
     for i in before:  # one re-solve from the saved estimate (see test_mapping)
         assert np.allclose(after[i].T_map_cam, before[i].T_map_cam, atol=0.03)
         assert after[i].mode == before[i].mode
     m2.step()  # images still waiting may register now
-    n_reg, slot = m2.status()['registered'], m2.images[2].slot
+    n_reg, state = m2.status()['registered'], m2.images[2].state
     assert not m2.add_image(prob.images[2])  # already in the map: ignored
     m2.step()
-    assert m2.status()['received'] == N_FIRST and m2.images[2].slot == slot
+    assert m2.status()['received'] == N_FIRST and m2.images[2].state == state
     assert m2.status()['registered'] == n_reg
     rest = Problem(prob.images[N_FIRST:], prob.priors,
                    [x for x in prob.matches if max(x[:2]) > N_FIRST], prob.T_gt, prob.points)
@@ -152,7 +161,8 @@ def test_failed_save_leaves_the_old_map_whole(saved, tmp_path, monkeypatch, wher
     small.save(d)
     old = _digest(d)
 
-    def broken_colmap(_m, path):
+    def broken_colmap(*args):
+        path = args[-1]
         path.mkdir()
         (path / 'cameras.bin').write_bytes(b'half')
         raise OSError(28, 'No space left on device')
@@ -160,9 +170,10 @@ def test_failed_save_leaves_the_old_map_whole(saved, tmp_path, monkeypatch, wher
     def broken(*_a, **_k):
         raise OSError(5, 'Input/output error')
 
-    target = {'colmap': ('_write_colmap', broken_colmap), 'fsync': ('_fsync_tree', broken),
-              'swap': ('_exchange', broken)}[where]
-    monkeypatch.setattr(persistence, *target)
+    target = {'colmap': (persistence, '_write_colmap', broken_colmap),
+              'fsync': (map_folder, '_fsync_tree', broken),
+              'swap': (map_folder, '_exchange', broken)}[where]
+    monkeypatch.setattr(*target)
     with pytest.raises(OSError):
         m.save(d)
     assert _digest(d) == old
@@ -177,7 +188,7 @@ def test_save_without_an_exchange_and_recovery_between_renames(saved, tmp_path, 
     _, m, _, _ = saved
     d = tmp_path / 'map'
     m.save(d)
-    monkeypatch.setattr(persistence, '_exchange', lambda a, b: False)
+    monkeypatch.setattr(map_folder, '_exchange', lambda a, b: False)
     m.save(d, {'k': 1})
     assert persistence.load_extra(d) == {'k': 1}
     assert sorted(p.name for p in tmp_path.iterdir()) == ['map']

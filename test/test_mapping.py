@@ -12,6 +12,7 @@ import pytest
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
 from cvdsfm_ros.core.mapping import (ImageObservation, Mapper, MapperConfig,
                                      PriorObservation, StepResult)
+from cvdsfm_ros.core.mapping import batch, covariance
 from cvdsfm_ros.core.mapping import priors as pr
 from cvdsfm_ros.core.mapping.graph import FactorSpec
 from cvdsfm_ros.core.types import AERIAL, GROUND, Intrinsics, yaw_of_rotation
@@ -163,6 +164,8 @@ def feed(m: Mapper, prob: Problem, with_priors: bool = True, skip: Tuple[int, ..
                 on_step(res)
     for _ in range(final_steps):
         m.step()
+    # clean data: no step phase may have failed (a bug would show as fewer registrations)
+    assert m.num_errors == 0, m.last_error
 
 
 def position_errors(m: Mapper, prob: Problem, mode: Optional[str] = 'registered'):
@@ -265,8 +268,8 @@ def test_isam2_hands_custom_factors_its_values_without_copying():
                                                         'sigmas': [0.1] * 6})],
                  {keys[0]: gtsam.Pose3()})
         g.flush()
-        assert g._theta_view.size() == g.isam.getLinearizationPoint().size() == 1
-        assert g._theta_view.exists(keys[0])
+        assert g.theta_view.size() == g.isam.getLinearizationPoint().size() == 1
+        assert g.theta_view.exists(keys[0])
         g.rebuild()
 
 
@@ -390,7 +393,7 @@ def test_gtsam_exception_is_caught_and_mapping_continues(fraction):
     n0 = m.status()['registered']
     assert n0 >= 8
     img = m.images[0]
-    bad = FactorSpec('proj', (ga.pose_key(img.slot), ga.landmark_key(10 ** 6)),
+    bad = FactorSpec('proj', (img.key, ga.landmark_key(10 ** 6)),
                      {'uv': [320.0, 240.0], 'cam': img.cam_id, 'img': 0, 'kp': 0,
                       'lm': 10 ** 6})
     ids = m.graph.update([bad], {ga.landmark_key(10 ** 6): np.array([50.0, 50.0, 1.0])})
@@ -456,7 +459,7 @@ def test_bad_input_is_refused_without_raising():
 def _gap_to_optimum(m: Mapper) -> float:
     """Largest camera position change when batch LM optimizes the mapper's own graph."""
     g = m.graph
-    opt = ga.batch_lm(g.full_graph(), g.estimate, 30)
+    opt = ga.batch_lm(batch.full_graph(g), g.estimate, 30)
     return max(np.linalg.norm(ga.matrix(opt.atPose3(k))[:3, 3] - g.pose(k)[:3, 3])
                for k in g.estimate.keys() if ga.is_pose_key(k))
 
@@ -582,7 +585,7 @@ def test_focal_of_an_uncalibrated_camera_is_refined():
         feed(m, prob)
         err = position_errors(m, prob)
         res[refine] = (np.mean([e for i, e in err.items() if kinds[i] == GROUND]),
-                       m.status()['registered'], m.cameras['car0'][1][0, 0])
+                       m.status()['registered'], m.state.cameras['car0'].K[0, 0])
     assert res[False][2] == pytest.approx(f_true / 0.8)  # f_init kept without refinement
     assert res[True][2] == pytest.approx(f_true, rel=0.03)
     assert res[True][0] < 0.5 * res[False][0]  # measured 0.36 m against 1.29 m
@@ -600,8 +603,8 @@ def test_deferred_global_updates_match_plain_isam2():
 
     def check(res: StepResult) -> None:
         for i in res.registered:
-            key = ga.pose_key(deferred.images[i].slot)
-            if not g.is_deferred(key) or g.reference_pose(key) is None:
+            key = deferred.images[i].key
+            if not g.is_deferred(key) or covariance.reference_pose(g, key) is None:
                 continue
             seen_deferred.append(i)
             # published before iSAM2 has it: the local covariance plus the map's
@@ -628,8 +631,8 @@ def test_deferred_global_updates_match_plain_isam2():
     ratios = [np.trace(b[i].cov6[:3, :3]) / np.trace(a[i].cov6[:3, :3]) for i in common]
     assert len(common) >= 0.8 * len(prob.images) and 0.67 < np.median(ratios) < 1.5
     # after the global update every pose's marginal came from one joint pass: iSAM2's numbers
-    keys = [ga.pose_key(deferred.images[i].slot) for i in common]
-    joint = [g.joint_pose_marginal(k) for k in keys]
+    keys = [deferred.images[i].key for i in common]
+    joint = [deferred.state.covs.joint_pose_marginal(g, k) for k in keys]
     assert all(j is not None for j in joint)
     for k, j in zip(keys, joint):
         m = g.marginal(k)

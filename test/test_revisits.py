@@ -113,10 +113,10 @@ def test_old_localized_tables_are_dropped_and_tracks_stay_consistent():
     m = Mapper(MapperConfig(revisit_keep_images=3))
     feed(m, prob)
     second_pass(m, prob)
-    loc = [i for i in m.by_idx if i.state == 'localized']
-    assert len(loc) > 3 and len(m._loc_data) == 3
+    loc = [i for i in m.state.by_idx if i.state == 'localized']
+    assert len(loc) > 3 and len(m.state.loc_kept) == 3
     for img in loc:
-        kept = img.idx in m._loc_data
+        kept = img.idx in m.state.loc_kept
         assert (len(img.obs.keypoints) > 0) == kept
         assert bool(m.tracks.neighbors.get(img.idx)) == kept
     poses = m.poses()
@@ -131,7 +131,7 @@ def test_tracks_remove_image_rebuilds_components():
     """A removed image leaves its pairs, and the tracks it joined split again."""
     t = Tracks()
     for i in range(3):
-        t.add_image(i, 5)
+        t.add_image(i)
     t.add_matches(0, 1, np.array([[0, 0], [1, 1]]))
     t.add_matches(1, 2, np.array([[0, 3]]))
     assert t.component((0 << 24) | 0, 10) == {0: 0, 1: 0, 2: 3}
@@ -173,9 +173,9 @@ def test_save_load_keeps_localized_and_prior_only(revisited, tmp_path):
         assert a[i].mode == b[i].mode
         assert np.allclose(a[i].T_map_cam, b[i].T_map_cam, atol=0.03)
     assert m2.status()['localized'] == m.status()['localized']
-    assert list(m2._loc_data) == list(m._loc_data)
-    for idx in m._loc_data:
-        assert np.array_equal(m2.tracks.feat_lm[idx], m.tracks.feat_lm[idx])
+    assert list(m2.state.loc_kept) == list(m.state.loc_kept)
+    for idx in m.state.loc_kept:
+        assert np.array_equal(m2.state.obs.lm_of[idx], m.state.obs.lm_of[idx])
 
 
 def test_old_prior_only_images_drop_their_features():
@@ -186,9 +186,9 @@ def test_old_prior_only_images_drop_their_features():
     feed(m, prob, skip=lonely)
     imgs = [m.images[i] for i in lonely]
     assert all(i.state == 'prior_only' for i in imgs)
-    assert len(m._prior_only_data) == 1
-    for i in m.by_idx:
+    assert len(m.state.prior_only_kept) == 1
+    for i in m.state.by_idx:
         if i.state == 'prior_only':
-            assert (len(i.obs.keypoints) > 0) == (i.idx in m._prior_only_data)
+            assert (len(i.obs.keypoints) > 0) == (i.idx in m.state.prior_only_kept)
     assert sum(len(i.obs.keypoints) == 0 for i in imgs) >= 2
     assert all(m.poses()[i].mode == 'prior_only' for i in lonely)

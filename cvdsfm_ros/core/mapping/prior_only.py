@@ -17,33 +17,31 @@ one image's matches per pass).
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.mapping import prior_factors as pf
 from cvdsfm_ros.core.mapping.revisits import keep_newest
-
-if TYPE_CHECKING:  # pragma: no cover - typing only
-    from cvdsfm_ros.core.mapping.incremental import Mapper, _Img
+from cvdsfm_ros.core.mapping.state import ImageRecord, MapState
 
 LOG = logging.getLogger(__name__)
 
 _KEY = ga.pose_key(0)  # the one variable of the image's own problem
 
 
-def place(m: 'Mapper', img: '_Img') -> bool:
+def place(m: MapState, img: ImageRecord) -> bool:
     """Solve an image's pose from its priors: ``img.T_fixed`` and ``img.cov_fixed`` (body)."""
-    specs = m._weak_specs(img, _KEY) + m._add_prior_factors(img, _KEY, [], apply=False)
+    specs = pf.weak_specs(m, img, _KEY) + pf.prior_specs(m, img, _KEY, [])
     factors = ga.graph(m.builder.build(s) for s in specs)
     try:
-        x = ga.batch_lm(factors, ga.values({_KEY: ga.pose3(m._prior_pose(img))}),
+        x = ga.batch_lm(factors, ga.values({_KEY: ga.pose3(pf.prior_pose(m, img))}),
                         m.cfg.batch_max_iterations)
         img.T_fixed = ga.matrix(ga.value_of(x, _KEY))
     except ga.GTSAM_ERRORS as e:
         LOG.warning('image %s: its priors gave no pose (%s); placed at the prior',
                     img.obs.image_id, ga.brief(e))
-        img.T_fixed = m._prior_pose(img)
+        img.T_fixed = pf.prior_pose(m, img)
         x = ga.values({_KEY: ga.pose3(img.T_fixed)})
     try:
         img.cov_fixed = ga.marginal_of(factors, x, _KEY)
@@ -52,12 +50,12 @@ def place(m: 'Mapper', img: '_Img') -> bool:
     return True
 
 
-def keep(m: 'Mapper', img: '_Img') -> None:
+def keep(m: MapState, img: ImageRecord) -> None:
     """Count a new prior-only image among those whose features stay; drop the oldest's."""
-    m._prior_only_data[img.idx] = None
-    keep_newest(m, m._prior_only_data, m.cfg.prior_only_keep_images)
+    m.prior_only_kept[img.idx] = None
+    keep_newest(m, m.prior_only_kept, m.cfg.prior_only_keep_images)
 
 
-def joined(m: 'Mapper', img: '_Img') -> None:
+def joined(m: MapState, img: ImageRecord) -> None:
     """Stop counting a prior-only image that registered."""
-    m._prior_only_data.pop(img.idx, None)
+    m.prior_only_kept.pop(img.idx, None)

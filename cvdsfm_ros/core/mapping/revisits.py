@@ -19,17 +19,13 @@ finds its 2D-3D correspondences through it; older ones keep their pose only.
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.mapping.state import LOCALIZED, ImageRecord, MapState, StepResult
 from cvdsfm_ros.core.mapping.tracks import project, projection_matrix
-
-if TYPE_CHECKING:  # pragma: no cover - typing only
-    from cvdsfm_ros.core.mapping.incremental import Mapper, StepResult, _Img
-
-LOCALIZED = 'localized'
 
 
 def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:  # noqa: N803
@@ -38,16 +34,17 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:  # noqa: N803
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def anchor_for(m: 'Mapper', img: '_Img', T: np.ndarray) -> Optional['_Img']:  # noqa: N803
+def anchor_for(m: MapState, img: ImageRecord,
+               T: np.ndarray) -> Optional[ImageRecord]:  # noqa: N803
     """Return the registered image a PnP pose revisits (nearest of its camera), else None."""
     c = m.cfg
     if c.revisit_radius_m <= 0:
         return None
     best, best_d = None, np.inf
-    for r in m._registered():
-        if r.cam_id != img.cam_id or r.slot is None or not m.graph.has(m._pose_key(r)):
+    for r in m.registered():
+        if r.cam_id != img.cam_id or not m.graph.has(r.key):
             continue
-        Tr = m._current_T(r)  # noqa: N806
+        Tr = m.current_T(r)  # noqa: N806
         d = float(np.linalg.norm(Tr[:3, 3] - T[:3, 3]))
         if d <= c.revisit_radius_m and d < best_d and \
                 rotation_angle_deg(Tr[:3, :3], T[:3, :3]) <= c.revisit_angle_deg:
@@ -80,26 +77,24 @@ def pnp_covariance(K: np.ndarray, T: np.ndarray, uv: np.ndarray,  # noqa: N803
     return sigma_px ** 2 * np.linalg.inv(info)
 
 
-def localize(m: 'Mapper', img: '_Img', T: np.ndarray, q: np.ndarray,  # noqa: N803
-             lm: np.ndarray, anchor: '_Img', res: 'StepResult') -> bool:
+def localize(m: MapState, img: ImageRecord, T: np.ndarray, q: np.ndarray,  # noqa: N803
+             lm: np.ndarray, anchor: ImageRecord, res: StepResult) -> bool:
     """Keep an image as localized against ``anchor``: its pose, covariance and inlier table."""
-    Ta = m._current_T(anchor)  # noqa: N806
+    Ta = m.current_T(anchor)  # noqa: N806
     X = np.stack([m.graph.point(ga.landmark_key(int(j))) for j in lm])  # noqa: N806
-    img.cov_rel = pnp_covariance(m._K(img), T, img.obs.keypoints[q], X, m.cfg.pixel_sigma_px)
+    img.cov_rel = pnp_covariance(m.K(img), T, img.obs.keypoints[q], X, m.cfg.pixel_sigma_px)
     img.T_rel = np.linalg.inv(Ta) @ T
     img.anchor = anchor.idx
     img.state = LOCALIZED
     img.n_map_matches = len(q)
-    table = m.tracks.feat_lm[img.idx]
-    table[:] = -1
-    table[q] = lm
-    m._loc_data[img.idx] = None
+    m.obs.set_lookup(img.idx, q, lm)
+    m.loc_kept[img.idx] = None
     res.localized.append(img.obs.image_id)
-    keep_newest(m, m._loc_data, m.cfg.revisit_keep_images)
+    keep_newest(m, m.loc_kept, m.cfg.revisit_keep_images)
     return True
 
 
-def keep_newest(m: 'Mapper', kept: 'OrderedDict[int, None]', limit: int) -> None:
+def keep_newest(m: MapState, kept: 'OrderedDict[int, None]', limit: int) -> None:
     """Drop the keypoints, matches and tables of the oldest images of ``kept`` beyond ``limit``.
 
     ``kept`` is an ordered set of image indices, oldest first; the images keep their poses.
@@ -107,19 +102,20 @@ def keep_newest(m: 'Mapper', kept: 'OrderedDict[int, None]', limit: int) -> None
     while len(kept) > limit:
         idx, _ = kept.popitem(last=False)
         m.tracks.remove_image(idx)
+        m.obs.drop_table(idx)
         m.by_idx[idx].obs.keypoints = np.zeros((0, 2))
 
 
-def pose(m: 'Mapper', img: '_Img', with_cov: bool):
+def pose(m: MapState, img: ImageRecord, with_cov: bool):
     """(T_map_cam, body covariance or None) of a localized image; None when its anchor left."""
     anchor = m.by_idx[img.anchor]
-    if anchor.slot is None or not m.graph.has(m._pose_key(anchor)):
+    if not m.in_graph(anchor):
         return None
-    Ta = m._current_T(anchor)  # noqa: N806
+    Ta = m.current_T(anchor)  # noqa: N806
     T = Ta @ img.T_rel  # noqa: N806
     if not with_cov:
         return T, None
-    c_anchor = m._marginal(m._pose_key(anchor))
+    c_anchor = m.covs.marginal(m.graph, anchor.key)
     if c_anchor is None or img.cov_rel is None:
         return T, None
     Ad = ga.adjoint(np.linalg.inv(img.T_rel))  # noqa: N806 - anchor body -> image body

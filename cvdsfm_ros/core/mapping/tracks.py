@@ -1,4 +1,4 @@
-"""Feature tracks from pairwise matches (union-find) and the feature -> landmark tables.
+"""Feature tracks from pairwise matches (union-find).
 
 A feature is (image index, keypoint index), encoded as one int ``img << 24 | kp``. Tracks are
 the connected components of the match graph. A component holding two different keypoints of
@@ -27,7 +27,7 @@ def unfeat(f: int) -> Tuple[int, int]:
 
 
 class Tracks:
-    """Union-find over features plus the pairwise matches and feature -> landmark arrays."""
+    """Union-find over features plus the pairwise matches."""
 
     def __init__(self) -> None:
         """Create empty tables."""
@@ -35,12 +35,10 @@ class Tracks:
         self.members: Dict[int, List[int]] = {}
         self.pairs: Dict[Tuple[int, int], np.ndarray] = {}  # (a, b), a < b -> (M, 2)
         self.neighbors: Dict[int, Dict[int, int]] = {}  # img -> {other: num matches}
-        self.feat_lm: Dict[int, np.ndarray] = {}  # img -> (N,) landmark id or -1
         self._removed_since_rebuild = 0
 
-    def add_image(self, img: int, num_kp: int) -> None:
-        """Create the landmark table of an image."""
-        self.feat_lm[img] = np.full(num_kp, -1, dtype=np.int64)
+    def add_image(self, img: int) -> None:
+        """Make an image known (no matches yet)."""
         self.neighbors.setdefault(img, {})
 
     def find(self, f: int) -> int:
@@ -81,7 +79,7 @@ class Tracks:
             self._union(feat(a, qa), feat(b, qb))
 
     def remove_image(self, img: int) -> None:
-        """Forget an image's matches and table (its features leave the tracks).
+        """Forget an image's matches (its features leave the tracks).
 
         The union-find is rebuilt from the remaining matches once the removed images reach
         a quarter of those with matches (amortized: its size stays bounded by the live ones).
@@ -90,7 +88,6 @@ class Tracks:
             self.pairs.pop((min(img, other), max(img, other)), None)
             self.neighbors.get(other, {}).pop(img, None)
         self.neighbors[img] = {}
-        self.feat_lm[img] = np.full(0, -1, dtype=np.int64)
         self._removed_since_rebuild += 1
         live = sum(1 for v in self.neighbors.values() if v)
         if self._removed_since_rebuild >= max(16, live // 4):

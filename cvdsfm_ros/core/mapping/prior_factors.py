@@ -1,0 +1,144 @@
+"""The prior factors of an image (CVD-SfM Sec. III-C): what they say and how much they weigh.
+
+- the weak kind-specific tilt / height prior (a ground camera's mounting height or a drone's
+  AGL altitude above the terrain under it, its pitch from its mount or the kind's nominal one);
+- the cross-view x / y / yaw prior, weighted by ``lambda_t`` and the image's matches to the
+  map (``alpha``), left out once a strongly supported PnP pose overruled it;
+- the GPS position;
+- relative yaw and relative motion to registered neighbours that hold priors (``lambda_R``,
+  ``lambda_m``, weighted by the matches between the two, ``beta``).
+
+The factor math is in :mod:`.priors`.
+"""
+
+from __future__ import annotations
+
+from typing import List, Tuple
+
+import numpy as np
+
+from cvdsfm_ros.core.mapping import priors as pr
+from cvdsfm_ros.core.mapping.factors import FactorSpec
+from cvdsfm_ros.core.mapping.state import REGISTERED, ImageRecord, MapState
+from cvdsfm_ros.core.types import AERIAL
+
+# z sigma of the weak prior of an image whose own GPS altitude is the only height known: its
+# GPS factor sets z alone (the weak prior keeps roll and pitch)
+FREE_Z_SIGMA_M = 1e4
+
+
+def terrain_sample(s: MapState, img: ImageRecord) -> None:
+    """Add a terrain height sample from the image's GPS altitude (ground camera or AGL)."""
+    p, c = img.prior, s.cfg
+    if p is None or p.gps_enu_m is None or p.gps_sigma_m is None:
+        return
+    g = np.asarray(p.gps_enu_m, float).reshape(-1)
+    if len(g) < 3:
+        return
+    s_v = float(np.broadcast_to(np.asarray(p.gps_sigma_m, float), (3,))[2])
+    if img.obs.kind == AERIAL:
+        if img.obs.altitude_agl_m is None:
+            return
+        z, sig = g[2] - float(img.obs.altitude_agl_m), np.hypot(s_v, c.aerial_agl_sigma_m)
+    else:
+        z, sig = g[2] - c.ground_camera_height_m, np.hypot(s_v, c.terrain_floor_sigma_m)
+    s.terrain.add_sample(img.obs.image_id, g[:2], z, sig)
+
+
+def kind_nominal(s: MapState, img: ImageRecord,
+                 xy=None) -> Tuple[float, float, float, float]:
+    """(pitch_down_rad, tilt_sigma_rad, z_m, z_sigma_m) of the image's camera kind.
+
+    z is the terrain height under the camera (``xy``, else its prior's position; see
+    :class:`~cvdsfm_ros.core.terrain.TerrainModel`, the image's own GPS left out) plus the
+    camera's height above it: a ground camera's mounting height, a drone's AGL altitude or
+    the nominal flight height. An image whose own GPS altitude is all that is known of
+    heights gets a free z here (its GPS factor sets it).
+    """
+    c, p = s.cfg, img.prior
+    if xy is None and p is not None:
+        xy = (p.x_m, p.y_m)
+    own_z = p is not None and p.gps_enu_m is not None and p.gps_sigma_m is not None \
+        and np.asarray(p.gps_enu_m).size >= 3
+    if xy is None:
+        terrain = None if own_z else s.terrain.default
+    else:
+        terrain = s.terrain.height(xy, exclude=img.obs.image_id, use_default=not own_z)
+    if img.obs.kind == AERIAL:
+        pitch, tilt = np.radians(c.aerial_pitch_deg), np.radians(c.aerial_tilt_sigma_deg)
+        if img.obs.altitude_agl_m is not None:
+            above, s_above = float(img.obs.altitude_agl_m), c.aerial_agl_sigma_m
+        else:
+            above, s_above = c.aerial_altitude_m, c.aerial_z_sigma_m
+    else:
+        pitch, tilt = np.radians(c.ground_pitch_deg), np.radians(c.ground_tilt_sigma_deg)
+        above, s_above = c.ground_camera_height_m, c.ground_z_sigma_m
+    if img.obs.pitch_down_deg is not None:
+        pitch = np.radians(float(img.obs.pitch_down_deg))
+    if terrain is None:
+        return pitch, tilt, float(np.asarray(p.gps_enu_m, float)[2]), FREE_Z_SIGMA_M
+    return pitch, tilt, terrain.height_m + above, float(np.hypot(s_above, terrain.sigma_m))
+
+
+def prior_pose(s: MapState, img: ImageRecord) -> np.ndarray:
+    """Return the pose from an image's priors alone: x/y/yaw, kind's pitch, GPS/nominal z."""
+    p = img.prior
+    pitch, _, z, _ = kind_nominal(s, img)
+    T = np.eye(4)
+    T[:3, :3] = pr.nominal_rotation(p.yaw_rad, pitch)
+    T[:3, 3] = [p.x_m, p.y_m, z]
+    if p.gps_enu_m is not None:
+        T[2, 3] = float(np.asarray(p.gps_enu_m)[2])
+    return T
+
+
+def weak_specs(s: MapState, img: ImageRecord, key: int, xy=None) -> List[FactorSpec]:
+    """Kind-specific weak roll/pitch and height prior (geo frame only)."""
+    pitch, tilt_sigma, z, z_sigma = kind_nominal(s, img, xy)
+    g = pr.gravity_in_camera(pitch)
+    return [FactorSpec('tilt_z', (key,), {'g': g.tolist(), 'z': z, 'tilt_sigma': tilt_sigma,
+                                          'z_sigma': z_sigma})]
+
+
+def prior_specs(s: MapState, img: ImageRecord, key: int,
+                neighbors: List[ImageRecord]) -> List[FactorSpec]:
+    """x/y/yaw prior (weighted), GPS, relative yaw and motion to prior-holding neighbours."""
+    c, p = s.cfg, img.prior
+    specs: List[FactorSpec] = []
+    if p is None:
+        return specs
+    w = pr.prior_weight(c.alpha, img.n_map_matches)
+    if c.lambda_t > 0 and not img.prior_outlier:
+        cov = p.covariance / (c.lambda_t * w)
+        specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
+                                                   'cov': cov.tolist()}))
+    if p.gps_enu_m is not None and p.gps_sigma_m is not None:
+        sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))
+        specs.append(FactorSpec('trans_prior', (key,),
+                                {'xyz': np.asarray(p.gps_enu_m, float).tolist(),
+                                 'sigmas': sig.tolist()}))
+    for nb in neighbors:
+        q = nb.prior
+        if q is None or nb.state != REGISTERED or img.prior_outlier or nb.prior_outlier:
+            continue
+        wij = pr.prior_weight(c.beta, s.tracks.num_matches(img.idx, nb.idx))
+        if c.lambda_R > 0:
+            sig = np.sqrt((p.covariance[2, 2] + q.covariance[2, 2]) / (c.lambda_R * wij))
+            specs.append(FactorSpec('rel_yaw', (nb.key, key),
+                                    {'dyaw': pr.wrap(p.yaw_rad - q.yaw_rad),
+                                     'sigma': float(sig)}))
+        if c.lambda_m > 0:
+            cov2 = (p.covariance[:2, :2] + q.covariance[:2, :2]) / c.lambda_m
+            specs.append(FactorSpec('rel_xy', (key, nb.key),
+                                    {'dxy': [p.x_m - q.x_m, p.y_m - q.y_m],
+                                     'cov': cov2.tolist()}))
+    return specs
+
+
+def gate_d2(s: MapState, img: ImageRecord, T: np.ndarray) -> float:  # noqa: N803
+    """Squared Mahalanobis distance of a pose's x/y/yaw to the image's prior (0: none)."""
+    p = img.prior
+    if p is None or not s.geo:
+        return 0.0
+    e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
+    return float(e @ np.linalg.solve(p.covariance, e))

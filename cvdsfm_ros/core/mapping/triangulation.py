@@ -1,0 +1,243 @@
+"""Landmarks: new tracks triangulated, known ones extended, duplicates merged, outliers dropped.
+
+(COLMAP's incremental triangulator.) A registered image's matched keypoints that no landmark
+holds yet start a track: its union-find component among registered images (or, where that
+component is inconsistent, the keypoint's direct matches) is triangulated by DLT and checked
+(ray angle, depth, reprojection), then refined jointly by iSAM2. A track that already has a
+landmark is extended by the observations that reproject within ``max_reproj_px``.
+
+Observations beyond ``max_reproj_px`` are dropped after each registration (those it moved)
+and after each global update (all); a landmark left with one observation is retired.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Set, Tuple
+
+import numpy as np
+
+from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.mapping.factors import FactorSpec
+from cvdsfm_ros.core.mapping.state import ImageRecord, MapState
+from cvdsfm_ros.core.mapping.tracks import (feat, max_ray_angle_deg, project,
+                                            projection_matrix, triangulate)
+
+
+def check_point(s: MapState, Ps: np.ndarray, uv: np.ndarray, centers: np.ndarray,  # noqa
+                min_angle_deg: Optional[float] = None) -> Optional[np.ndarray]:
+    """DLT of one point from its views, None unless its rays, depths and errors pass."""
+    c = s.cfg
+    X = triangulate(Ps, uv)  # noqa: N806
+    if not np.all(np.isfinite(X)):
+        return None
+    ang = c.init_min_tri_angle_deg if min_angle_deg is None else min_angle_deg
+    if max_ray_angle_deg(centers, X) < ang:
+        return None
+    for P, u in zip(Ps, uv):  # noqa: N806
+        p, z = project(P, X[None])
+        if z[0] <= 0 or np.linalg.norm(p[0] - u) > c.max_reproj_px:
+            return None
+    return X
+
+
+def reprojects(s: MapState, img: ImageRecord, T: np.ndarray, X: np.ndarray,  # noqa: N803
+               kp: int) -> bool:
+    """Whether point X lies in front of img (at pose T) within max_reproj_px of keypoint kp."""
+    p, z = project(projection_matrix(s.K(img), T), X[None])
+    return bool(z[0] > 0 and np.linalg.norm(p[0] - img.obs.keypoints[kp]) <= s.cfg.max_reproj_px)
+
+
+def triangulate_new(s: MapState, img: ImageRecord, T: np.ndarray,  # noqa: N803
+                    reg: Dict[int, ImageRecord], vals: dict) -> List[FactorSpec]:
+    """Triangulate tracks through img's unassigned matched keypoints; extend known ones."""
+    c, obs = s.cfg, s.obs
+    specs: List[FactorSpec] = []
+    cand = set()
+    for other in s.tracks.neighbors.get(img.idx, {}):
+        if other in reg:
+            m = s.tracks.matches(img.idx, other)
+            cand.update(m[obs.landmarks_of(other, m[:, 1]) < 0, 0].tolist())
+    poses = {img.idx: T}
+
+    def pose_of(i: int) -> np.ndarray:
+        if i not in poses:
+            poses[i] = s.current_T(s.by_idx[i])
+        return poses[i]
+
+    for kp in sorted(cand):
+        if obs.lm_of[img.idx][kp] >= 0:
+            continue
+        tr = s.tracks.component(feat(img.idx, kp), c.max_track_len)
+        if tr is None:
+            tr = s.tracks.direct(img.idx, kp, reg)
+        tr = {i: k for i, k in tr.items() if i in reg}
+        known = {int(obs.lm_of[i][k]) for i, k in tr.items() if obs.lm_of[i][k] >= 0}
+        free = {i: k for i, k in tr.items() if obs.lm_of[i][k] < 0}
+        if len(known) == 1:  # the track already has a landmark: extend it
+            lm = known.pop()
+            if not obs.has(lm) or not s.graph.has(ga.landmark_key(lm)):
+                continue
+            X = s.graph.point(ga.landmark_key(lm))  # noqa: N806
+            for i, k in free.items():
+                if i not in obs.track(lm) and reprojects(s, s.by_idx[i], pose_of(i), X, k):
+                    specs += s.observe(lm, s.by_idx[i], k)
+            continue
+        if known or len(free) < 2 or img.idx not in free:
+            continue
+        ids = sorted(free)
+        Ps = np.stack([projection_matrix(s.K(s.by_idx[i]), pose_of(i)) for i in ids])  # noqa
+        uv = np.stack([s.by_idx[i].obs.keypoints[free[i]] for i in ids])
+        centers = np.stack([pose_of(i)[:3, 3] for i in ids])
+        X = check_point(s, Ps, uv, centers, c.min_tri_angle_deg)  # noqa: N806
+        if X is None:
+            continue
+        lm = s.new_landmark(vals, X, specs)
+        for i in ids:
+            specs += s.observe(lm, s.by_idx[i], free[i])
+    return specs
+
+
+def merge_duplicates(s: MapState, img: ImageRecord, reg: Dict[int, ImageRecord]) -> None:
+    """Merge landmarks that img's matches show to be one point (e.g. where pieces meet).
+
+    A match between a keypoint of img on landmark A and a neighbour's keypoint on landmark
+    B != A proposes A = B; B's observations move to A when each of them reprojects within
+    ``max_reproj_px`` at A's position. B is retired like a landmark left with one view.
+    """
+    obs, g = s.obs, s.graph
+    votes: Dict[Tuple[int, int], int] = {}
+    for other in s.tracks.neighbors.get(img.idx, {}):
+        if other not in reg or other == img.idx:
+            continue
+        m = s.tracks.matches(img.idx, other)
+        la, lb = obs.landmarks_of(img.idx, m[:, 0]), obs.landmarks_of(other, m[:, 1])
+        two = (la >= 0) & (lb >= 0) & (la != lb)  # two landmarks for one match
+        for a, b in zip(la[two], lb[two]):
+            pair = (int(min(a, b)), int(max(a, b)))
+            votes[pair] = votes.get(pair, 0) + 1
+    add: List[FactorSpec] = []
+    remove: List[int] = []
+    gone: Set[int] = set()
+    for a, b in sorted(votes):
+        if a in gone or b in gone or not obs.has(a) or not obs.has(b):
+            continue
+        keep, drop = (a, b) if obs.track_length(a) >= obs.track_length(b) else (b, a)
+        kkey, dkey = ga.landmark_key(keep), ga.landmark_key(drop)
+        if not (g.has(kkey) and g.has(dkey)):
+            continue
+        X = g.point(kkey)  # noqa: N806
+        moves = [(i, kp) for i, kp in obs.track(drop).items() if i not in obs.track(keep)]
+        if not all(s.in_graph(s.by_idx[i]) and
+                   reprojects(s, s.by_idx[i], s.current_T(s.by_idx[i]), X, kp)
+                   for i, kp in moves):
+            continue
+        remove += g.specs_of(dkey)
+        obs.retire(drop)
+        for i, kp in moves:
+            add += s.observe(keep, s.by_idx[i], kp)
+        add.append(s.retire_point_spec(drop))
+        gone.add(drop)
+    if gone:
+        s.num_merged += len(gone)
+        s.commit(add, {}, sorted(set(remove)), post=False)
+
+
+def filter_landmarks(s: MapState, key: int) -> None:
+    """Drop observations of landmarks seen by pose ``key`` with a large reprojection error.
+
+    Checked: every observation of those landmarks, or with deferred global updates only
+    the ones the local refinement moved (this pose's, and all of its new landmarks'; the
+    rest were checked after the last global update and have not moved since).
+    """
+    g = s.graph
+    sids = []
+    for sid in g.specs_of(key):
+        f = g.specs[sid]
+        if f.kind != 'proj':
+            continue
+        if g.defer and not g.is_deferred(f.keys[1]):
+            sids.append(sid)
+        else:
+            sids += [i for i in g.specs_of(f.keys[1]) if g.specs[i].kind == 'proj']
+    filter_observations(s, sids)
+
+
+def filter_all_landmarks(s: MapState) -> float:
+    """Check every observation (after a global update moved the whole map).
+
+    Returns the mean reprojection error (px) of the observations kept.
+    """
+    sids = [i for i, f in s.graph.specs.items() if f.kind == 'proj']
+    errs, removed = filter_observations(s, sids)
+    kept = np.array([e for i, e in zip(sids, errs) if i not in removed])
+    kept = kept[np.isfinite(kept)]
+    return float(np.mean(kept)) if len(kept) else float('nan')
+
+
+def filter_observations(s: MapState, sids: List[int]) -> Tuple[np.ndarray, Set[int]]:
+    """Drop those of the projection specs ``sids`` with a large reprojection error.
+
+    A pose keeps at least ``min_pnp_inliers // 2`` observations; a landmark left with fewer
+    than two observations is retired (its factors replaced by a weak point prior).
+    Returns the errors of ``sids`` and the spec ids removed.
+    """
+    c, g = s.cfg, s.graph
+    bad: Dict[int, List[int]] = {}  # lm -> bad spec ids
+    errs = reprojection_errors(s, sids)
+    for sid, e in zip(sids, errs):
+        if e > c.max_reproj_px:
+            bad.setdefault(g.specs[sid].data['lm'], []).append(sid)
+    if not bad:
+        return errs, set()
+    n_pose: Dict[int, int] = {}
+    add, remove = [], []
+    keep_min = max(c.min_pnp_inliers // 2, 3)
+    for lm, lm_sids in bad.items():
+        lkey = ga.landmark_key(lm)
+        proj = [i for i in g.specs_of(lkey) if g.specs[i].kind == 'proj']
+        dying = len(proj) - len(lm_sids) < 2
+        drop = proj if dying else lm_sids
+        pkeys = [g.specs[i].keys[0] for i in drop]
+        for pk in pkeys:
+            n_pose.setdefault(pk, g.num_proj_of(pk))
+        if any(n_pose[pk] - 1 < keep_min for pk in pkeys):
+            continue
+        for pk in pkeys:
+            n_pose[pk] -= 1
+        remove += drop
+        for i in drop:
+            s.obs.unobserve(lm, g.specs[i].data['img'])
+        if dying:
+            remove += [i for i in g.specs_of(lkey) if i not in drop]
+            add.append(s.retire_point_spec(lm))
+            s.obs.retire(lm)
+    if remove:
+        s.commit(add, {}, sorted(set(remove)), post=False)
+    return errs, set(remove)
+
+
+def reprojection_errors(s: MapState, sids: List[int]) -> np.ndarray:
+    """Reprojection errors (px) of projection specs, vectorized (inf behind the camera)."""
+    if not sids:
+        return np.zeros(0)
+    g = s.graph
+    specs = [g.specs[i] for i in sids]
+    pkeys = sorted({f.keys[0] for f in specs})
+    lkeys = sorted({f.keys[1] for f in specs})
+    imgs = sorted({f.data['img'] for f in specs})
+    prow = {k: r for r, k in enumerate(pkeys)}
+    lrow = {k: r for r, k in enumerate(lkeys)}
+    irow = {k: r for r, k in enumerate(imgs)}
+    T = np.stack([g.pose(k) for k in pkeys])[[prow[f.keys[0]] for f in specs]]  # noqa: N806
+    X = np.stack([g.point(k) for k in lkeys])[[lrow[f.keys[1]] for f in specs]]  # noqa: N806
+    K = np.stack([s.K(s.by_idx[i]) for i in imgs])  # noqa: N806
+    K = K[[irow[f.data['img']] for f in specs]]  # noqa: N806
+    uv = np.array([f.data['uv'] for f in specs], dtype=float).reshape(-1, 2)
+    Xc = np.einsum('nji,nj->ni', T[:, :3, :3], X - T[:, :3, 3])  # noqa: N806
+    z = Xc[:, 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        p = np.stack([K[:, 0, 0] * Xc[:, 0] / z + K[:, 0, 2],
+                      K[:, 1, 1] * Xc[:, 1] / z + K[:, 1, 2]], axis=1)
+    e = np.linalg.norm(p - uv, axis=1)
+    e[~(z > 0)] = np.inf
+    return e

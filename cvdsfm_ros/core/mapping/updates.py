@@ -1,0 +1,43 @@
+"""Global updates: when the deferred factors go to iSAM2, and the landmark work after them.
+
+With deferred updates (``global_update_fraction`` > 0) a registered image is refined with the
+map held, and iSAM2 takes the new images' factors in one update once they reach
+``global_update_fraction`` of its images, or at an idle step (see :mod:`.graph`). The map
+moved then: every observation is checked again, images that failed against the old map get
+another try and landmarks that only now reproject together (e.g. two pieces) may merge.
+"""
+
+from __future__ import annotations
+
+from cvdsfm_ros.core.mapping import triangulation as tri
+from cvdsfm_ros.core.mapping.state import REGISTERED, MapState
+
+
+def global_update_due(s: MapState) -> bool:
+    """Deferred mode: whether the poses waiting for iSAM2 reach the set fraction."""
+    if not s.graph.defer:
+        return False
+    n_new = s.graph.num_deferred_poses()
+    n_map = sum(1 for i in s.by_idx if i.state == REGISTERED) - n_new
+    return n_new > 0 and n_new >= s.cfg.global_update_fraction * n_map
+
+
+def flush(s: MapState) -> bool:
+    """Hand the deferred factors to iSAM2, then check every observation; returns whether any.
+
+    The check gives the mean reprojection error of the map (kept in ``s.reproj_cache``).
+    """
+    s.covs.forget_deferred(s.graph)
+    flushed = s.graph.flush(s.cfg.global_update_post_updates)
+    s.sync_if_rebuilt()
+    if flushed:
+        s.reproj_cache = (s.reproj_state(), tri.filter_all_landmarks(s))
+        for img in s.by_idx:
+            if img.state != REGISTERED:
+                img.failed_at = img.failed_reg = 0
+        reg = {i.idx: i for i in s.registered()}
+        for idx in s.merge_after_flush:
+            if idx in reg:
+                tri.merge_duplicates(s, reg[idx], reg)
+    s.merge_after_flush = []
+    return flushed
