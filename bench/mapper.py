@@ -163,11 +163,12 @@ def world_tables(worlds, features: str, gps_noise_m: Optional[float], items, out
         settings += ['--set', item if '.' in key else 'mapping.' + item]
     for world in worlds:
         out = out_root / Path(world).name
-        argv = ['compare', str(world), '--out', str(out), '--methods', 'cvdsfm', 'variant_a',
-                '--features', features, '--no-progress'] + settings
+        argv = ['compare', str(world), '--out', str(out), '--methods', 'cvdsfm', 'gps_priors',
+                'variant_a', '--features', features, '--no-progress'] + settings
         if gps_noise_m is not None:
             argv += ['--gps-from-truth', '--gps-noise', str(gps_noise_m), '--seed', '0']
-        print(f'\n## {world}: full system and Variant A (cvdsfm compare)', flush=True)
+        print(f'\n## {world}: full system, GPS priors only, Variant A (cvdsfm compare)',
+              flush=True)
         rc = cli_main(argv)
         if rc:
             raise SystemExit(f'cvdsfm compare failed on {world} (exit {rc})')

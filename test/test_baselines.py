@@ -166,26 +166,28 @@ def test_cli_missing_dataset_fails_with_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_cli_compare_end_to_end(world, tmp_path, capsys):
-    """All four methods on the same images: per-method outputs and the three reports."""
+    """All five methods on the same images: per-method outputs and the three reports."""
     from cvdsfm_ros.cli import main
     out = tmp_path / 'cmp'
     setting = 'mapping.global_update_fraction=0.05'  # the default: only the plumbing
     rc = main(['compare', str(world), '--out', str(out), '--features', 'sift+nn',
                '--max-images', '16', '--no-progress', '--set', setting])
     assert rc == 0
-    for method in ('cvdsfm', 'variant_a'):
+    for method in ('cvdsfm', 'gps_priors', 'variant_a'):
         run = json.loads((out / method / 'report.json').read_text())['run']
         assert run['settings'] == [setting]
+    assert 'no prior factors' in json.loads(
+        (out / 'variant_a' / 'report.json').read_text())['run']['method']
     printed = capsys.readouterr().out
-    methods = ['cvdsfm', 'variant_a', 'colmap', 'colmap_gps']
+    methods = ['cvdsfm', 'gps_priors', 'variant_a', 'colmap', 'colmap_gps']
     d = json.loads((out / 'report.json').read_text())
     assert [m['method'] for m in d['methods']] == methods and d['images'] == 16
     for m in d['methods']:
         assert m['input'] == 16 and 0.0 <= m['coverage']['total'] <= 1.0
         assert m['runtime_s'] is not None and m['runtime_s'] > 0.0
         assert (out / m['method'] / 'poses.csv').is_file()
-    assert d['methods'][2]['absolute_horizontal_median_m'] is None  # plain COLMAP: own frame
+    assert d['methods'][3]['absolute_horizontal_median_m'] is None  # plain COLMAP: own frame
     html = (out / 'report.html').read_text()
-    assert html.count('<tr>') == 5
-    assert (out / 'report.md').read_text().count('\n| ') == 5
+    assert html.count('<tr>') == 6
+    assert (out / 'report.md').read_text().count('\n| ') == 6
     assert 'COLMAP (SIFT, ratio 0.8)' in printed

@@ -1,8 +1,10 @@
 """``cvdsfm compare``: this system and the COLMAP baselines on the same images, one table.
 
-Methods: ``cvdsfm`` (``cvdsfm run``), ``variant_a`` (``cvdsfm run --no-prior``: no
-cross-view prior, the paper's Variant A), ``colmap`` (COLMAP incremental SfM, SIFT, ratio 0.8,
-the paper's COLMAP row) and ``colmap_gps`` (COLMAP with the GPS as position priors). Every
+Methods: ``cvdsfm`` (``cvdsfm run``), ``gps_priors`` (``cvdsfm run --no-prior``: no
+cross-view prior, the GPS factors stay), ``variant_a`` (``cvdsfm run --variant-a``: the
+paper's Variant A, no prior factors of any kind; the map is aligned to the priors / GPS for
+output only), ``colmap`` (COLMAP incremental SfM, SIFT, ratio 0.8, the paper's COLMAP row) and
+``colmap_gps`` (COLMAP with the GPS as position priors). Every
 method gets the same images (time order, ``--max-images``) and the same GPS input. Writes
 OUT/<method>/ (poses.csv, poses.tum, model, report.md/json, top_view.png) and OUT/report.md,
 report.json, report.html; prints the Markdown table; progress goes to stderr.
@@ -20,9 +22,12 @@ from typing import Any, Dict, List
 
 from cvdsfm_ros.cli import CliError
 
-METHODS = ('cvdsfm', 'variant_a', 'colmap', 'colmap_gps')
-LABELS = {'cvdsfm': 'cvdsfm (ours)', 'variant_a': 'cvdsfm Variant A (no cross-view prior)',
+METHODS = ('cvdsfm', 'gps_priors', 'variant_a', 'colmap', 'colmap_gps')
+LABELS = {'cvdsfm': 'cvdsfm (ours)',
+          'gps_priors': 'cvdsfm, GPS priors only (no cross-view prior)',
+          'variant_a': 'Variant A (paper): no prior factors, Sim(3)-aligned',
           'colmap': 'COLMAP (SIFT, ratio 0.8)', 'colmap_gps': 'COLMAP + GPS pose priors'}
+OURS = ('cvdsfm', 'gps_priors', 'variant_a')  # rows of ``cvdsfm run``
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,7 +54,8 @@ def _run_cvdsfm(method: str, args: argparse.Namespace, ds, out: Path):
     from cvdsfm_ros.cli import run as run_cli
     from cvdsfm_ros.core.poses_io import read_poses_csv
     ns = argparse.Namespace(
-        dataset=args.dataset, out=out, features=args.features, no_prior=method == 'variant_a',
+        dataset=args.dataset, out=out, features=args.features, no_prior=method == 'gps_priors',
+        variant_a=method == 'variant_a',
         no_gps=args.no_gps, gps=args.gps, gps_from_truth=args.gps_from_truth,
         gps_noise=args.gps_noise, gps_sigma=args.gps_sigma, seed=args.seed,
         max_images=args.max_images, set=args.set, no_progress=args.no_progress)
@@ -91,7 +97,7 @@ def _evaluate_row(method: str, ds, estimates, reproj, runtime, georef, notes, ou
     report = evaluate(estimates, ds, reprojection_px=reproj)
     d = report.to_dict()
     plot = out / 'top_view.png'
-    if method in ('cvdsfm', 'variant_a'):  # ``cvdsfm run`` wrote its own report and plot
+    if method in OURS:  # ``cvdsfm run`` wrote its own report and plot
         return MethodRow(method, LABELS[method], d, georef, runtime,
                          plot if plot.is_file() else None, notes)
     (out / 'report.json').write_text(json.dumps({**json.loads(report.to_json()), 'run': {
@@ -120,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         _say(f'[{i}/{len(methods)}] {method} on {len(frames)} images of {ds.name}')
         try:
-            if method in ('cvdsfm', 'variant_a'):
+            if method in OURS:
                 got = _run_cvdsfm(method, args, ds, out)
             else:
                 got = _run_colmap(method, args, ds, frames, out)
@@ -129,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         rows.append(_evaluate_row(method, ds, *got, out))
     meta: Dict[str, Any] = {
         'title': f'Comparison on {ds.name}', 'dataset': ds.name, 'images': len(frames),
-        'features': args.features if {'cvdsfm', 'variant_a'} & set(methods) else None,
+        'features': args.features if set(OURS) & set(methods) else None,
         'gps_input': gps_text, 'methods_run': methods}
     paths = write_report(rows, meta, args.out)
     print(render_markdown(rows, meta), end='')

@@ -16,6 +16,7 @@ the current image with every output written for the images so far (exit status 1
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
@@ -58,7 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='write poses and progress every N images (and at any stop)')
     parser.add_argument('--features', default='disk+lightglue', help='feature preset')
     parser.add_argument('--no-prior', action='store_true',
-                        help='no cross-view prior (the paper\'s Variant A)')
+                        help='no cross-view prior (the GPS factors stay)')
+    parser.add_argument('--variant-a', action='store_true',
+                        help='the paper\'s Variant A: no prior factors of any kind (a local '
+                        'map, Sim(3)-aligned to the priors / GPS for output)')
     add_input_arguments(parser)
     add_settings_argument(parser)
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -119,8 +123,15 @@ def load_input(args: argparse.Namespace):
 
 
 # options written to progress.json and restored by --resume
-_RESUMED = ('dataset', 'out', 'features', 'no_prior', 'no_gps', 'gps', 'gps_from_truth',
-            'gps_noise', 'gps_sigma', 'seed', 'max_images', 'set', 'dem')
+_RESUMED = ('dataset', 'out', 'features', 'no_prior', 'variant_a', 'no_gps', 'gps',
+            'gps_from_truth', 'gps_noise', 'gps_sigma', 'seed', 'max_images', 'set', 'dem')
+
+
+def method_name(args: argparse.Namespace) -> str:
+    """Name the method the options give (as in the reports)."""
+    if getattr(args, 'variant_a', False):
+        return 'cvdsfm Variant A (paper: no prior factors, Sim(3)-aligned)'
+    return 'cvdsfm' + (' (GPS priors only: no cross-view prior)' if args.no_prior else '')
 
 
 def _options(args: argparse.Namespace) -> dict:
@@ -179,6 +190,8 @@ def run(args: argparse.Namespace) -> int:
     elif args.dataset is None or args.out is None:
         raise CliError('give a dataset and --out (or --resume OUT)')
     configs = component_configs(args.set)
+    if getattr(args, 'variant_a', False):
+        configs['mapping'] = dataclasses.replace(configs['mapping'], use_prior_factors=False)
     ds, frames, gps_text = load_input(args)
     dem = getattr(args, 'dem', None)
     if dem is not None and not Path(dem).is_file():
@@ -330,7 +343,7 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
         print(f'cvdsfm run: warning: no reprojection error: {e}', file=sys.stderr)
         reproj = float('nan')
     report = evaluate(estimates, ds, reprojection_px=reproj if np.isfinite(reproj) else None)
-    meta = {'method': 'cvdsfm' + (' (Variant A: no cross-view prior)' if args.no_prior else ''),
+    meta = {'method': method_name(args),
             'features': args.features, 'settings': list(args.set), 'gps_input': gps_text,
             'images': len(frames), 'runtime_s': round(seconds, 1),
             'seconds_per_image': {k: float(np.median(v)) if v else None

@@ -19,7 +19,6 @@ import struct
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, TypeVar
 
 import rclpy
@@ -30,9 +29,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from cvdsfm_ros.core.bag import (BagError, BagMessage, BagReader, PlaybackStats, PlayConfig,
                                  Schedule, format_progress, make_topic_filter, parse_remaps,
                                  play)
-from cvdsfm_ros.core.config import cfg_field, ConfigError
+from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.nodes.common import declare_config
-from cvdsfm_ros.nodes.configs import BagPlayerNodeConfig
+from cvdsfm_ros.nodes.configs import BagPlayerNodeConfig, BagPlayerOptions
 from cvdsfm_ros.resources import max_message_bytes
 
 C = TypeVar('C')
@@ -40,29 +39,6 @@ C = TypeVar('C')
 # rosbag2's /clock publisher (rclcpp::ClockQoS): keep last 1, best effort, volatile.
 CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
-
-
-_f = cfg_field  # field with help text, range and choices metadata
-
-
-@dataclass(frozen=True)
-class BagPlayerOptions:
-    """Publishing and lifetime options of the bag_player node (besides BagPlayerNodeConfig)."""
-
-    qos_depth: int = _f(100, 'publisher queue depth', min=1, max=100000)
-    best_effort: bool = _f(False, 'publish best effort (sensor data) instead of reliable')
-    clock_rate_hz: float = _f(100.0, '/clock rate between messages', min=1.0, max=10000.0)
-    start_delay_s: float = _f(0.0, 'wait this long after creating publishers', min=0.0,
-                              max=600.0)
-    exit_when_done: bool = _f(True, 'shut the node down when playback ends')
-    progress: bool = _f(False, 'print a progress line on stderr')
-    shift_stamps_per_loop: bool = _f(False, 'with loop: move header stamps and /clock past the '
-                                     'previous pass on every pass')
-    loop_gap_s: float = _f(1.0, 'with shift_stamps_per_loop: bag time between two passes',
-                           min=0.001, max=3600.0)
-    max_message_bytes: int = _f(0, 'refuse (skip, count) messages above this serialized size; '
-                                '0: the largest maxMessageSize of the Fast DDS profile in use',
-                                min=0)
 
 
 NS_PER_S = 1_000_000_000

@@ -255,6 +255,26 @@ class BagPlayerNodeConfig:
                                              'until each of them subscribes to a played topic')
 
 
+@dataclass(frozen=True)
+class BagPlayerOptions:
+    """Publishing and lifetime options of the bag_player node (besides BagPlayerNodeConfig)."""
+
+    qos_depth: int = _f(100, 'publisher queue depth', min=1, max=100000)
+    best_effort: bool = _f(False, 'publish best effort (sensor data) instead of reliable')
+    clock_rate_hz: float = _f(100.0, '/clock rate between messages', min=1.0, max=10000.0)
+    start_delay_s: float = _f(0.0, 'wait this long after creating publishers', min=0.0,
+                              max=600.0)
+    exit_when_done: bool = _f(True, 'shut the node down when playback ends')
+    progress: bool = _f(False, 'print a progress line on stderr')
+    shift_stamps_per_loop: bool = _f(False, 'with loop: move header stamps and /clock past the '
+                                     'previous pass on every pass')
+    loop_gap_s: float = _f(1.0, 'with shift_stamps_per_loop: bag time between two passes',
+                           min=0.001, max=3600.0)
+    max_message_bytes: int = _f(0, 'refuse (skip, count) messages above this serialized size; '
+                                '0: the largest maxMessageSize of the Fast DDS profile in use',
+                                min=0)
+
+
 # Core configs that nodes declare under a prefix: (prefix, module, class name).
 CORE_CONFIGS = {
     'feature_matcher': [('features.', 'cvdsfm_ros.core.features.config', 'FeatureConfig'),
@@ -277,7 +297,6 @@ def node_parameters() -> Dict[str, List[Tuple[str, type]]]:
                    ('vehicles.', VehiclesConfig)],
         'bag_player': [('', BagPlayerNodeConfig)],
     }
-    from cvdsfm_ros.nodes.bag_player import BagPlayerOptions  # it lives with its node
     out['bag_player'].append(('', BagPlayerOptions))
     for node, entries in CORE_CONFIGS.items():
         for prefix, module, name in entries:

@@ -25,7 +25,7 @@ from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesC
 from cvdsfm_ros.nodes.conversions import covariance3_to_list, tile_from_msg
 from cvdsfm_ros.nodes.fixes import MapPoseBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
-from cvdsfm_ros.nodes.inputs import VehicleInputs
+from cvdsfm_ros.nodes.vehicle_inputs import VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 

@@ -21,7 +21,7 @@ from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run
                                      stamp_to_ns, subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
-from cvdsfm_ros.nodes.inputs import VehicleInputs
+from cvdsfm_ros.nodes.vehicle_inputs import VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}

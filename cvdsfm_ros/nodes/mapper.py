@@ -27,7 +27,8 @@ from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_
                                      stamp_to_ns, subscribe_vehicle_sensors, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.health import Diagnostics, Latency, Report
-from cvdsfm_ros.nodes.inputs import VehicleInputs, features_problem
+from cvdsfm_ros.nodes.inputs import features_problem
+from cvdsfm_ros.nodes.vehicle_inputs import VehicleInputs
 from cvdsfm_ros.nodes.nav_output import (NavGate, OdomBuffer, inflation_to_gate, odometry_matrix,
                                          transform_msg)
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,

@@ -131,7 +131,7 @@ def refine_focals(s: 'MapState') -> None:
     for v in due:
         cams.focal_next[v] = 2 * counts[v]
     out = batch.refine_focals(s.graph, {cams[v].cam_id: cams[v].K for v in due},
-                             c.batch_max_iterations)
+                              c.batch_max_iterations)
     if out is None:
         return
     focals, solution = out
