@@ -344,7 +344,7 @@ def test_step_errors_are_counted_and_logged_once_per_kind(full_run, caplog):
     feed(m2, Problem(prob.images[:8], prob.priors,
                      [x for x in prob.matches if max(x[:2]) < 8], prob.T_gt, prob.points))
     n = len(m2.poses())
-    m2._place_prior_only = broken
+    m2._refine = broken
     with caplog.at_level('ERROR', logger='cvdsfm_ros'):
         for _ in range(3):
             m2.step()
@@ -355,6 +355,24 @@ def test_step_errors_are_counted_and_logged_once_per_kind(full_run, caplog):
     assert len(logged) == 1 and logged[0].exc_info is not None
     assert len(m2.poses()) == n
     assert m.poses().keys() == before.keys()
+
+
+def test_a_failing_phase_does_not_stop_the_step(full_run):
+    """Registration broken: each step counts the fault and still places prior-only images."""
+    _, prob, _ = full_run
+    m = Mapper(MapperConfig())
+
+    def broken(res):
+        raise ValueError('registration fault')
+
+    m._register = broken
+    sub = Problem(prob.images[:6], prob.priors, [x for x in prob.matches if max(x[:2]) < 6],
+                  prob.T_gt, prob.points)
+    with pytest.raises(AssertionError):  # feed() asserts a clean run
+        feed(m, sub)
+    st = m.status()
+    assert st['errors'] == st['received'] + 2 and st['registered'] == 0
+    assert st['prior_only'] == 6 and len(m.poses()) == 6
 
 
 def test_variant_a_local_map_then_sim3():

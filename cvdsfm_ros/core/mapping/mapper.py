@@ -169,7 +169,7 @@ class Mapper:
         s.steps += 1
         self._guarded(self._sync_cameras)
         self._guarded(self._register, res)
-        self._guarded(self._place_prior_only, res)
+        self._guarded(po.place_waiting, s, res)
         idle = not (res.registered or res.prior_only)
         self._guarded(self._optimize, idle)
         self._guarded(self._refine, res)
@@ -229,25 +229,6 @@ class Mapper:
                 break
             if updates.global_update_due(s):
                 updates.flush(s)
-
-    def _place_prior_only(self, res: StepResult) -> None:
-        """Images that could not register but have a prior are placed from it alone.
-
-        In the geo frame each is solved on its own, outside the map (see prior_only).
-        """
-        s = self.state
-        for img in s.by_idx:
-            if img.state != WAITING:
-                continue
-            img.steps_waited += 1
-            if img.prior is None or img.steps_waited <= s.cfg.prior_only_after_steps:
-                continue
-            img.state = PRIOR_ONLY
-            img.n_map_matches = 0
-            res.prior_only.append(img.obs.image_id)
-            po.keep(s, img)
-            if s.geo:
-                po.place(s, img)
 
     def _optimize(self, idle: bool) -> None:
         s, c = self.state, self.state.cfg

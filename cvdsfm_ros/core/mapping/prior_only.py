@@ -23,11 +23,30 @@ import numpy as np
 from cvdsfm_ros.core.adapters import gtsam_adapter as ga
 from cvdsfm_ros.core.mapping import prior_factors as pf
 from cvdsfm_ros.core.mapping.revisits import keep_newest
-from cvdsfm_ros.core.mapping.state import ImageRecord, MapState
+from cvdsfm_ros.core.mapping.state import PRIOR_ONLY, WAITING, ImageRecord, MapState, StepResult
 
 LOG = logging.getLogger(__name__)
 
 _KEY = ga.pose_key(0)  # the one variable of the image's own problem
+
+
+def place_waiting(m: MapState, res: StepResult) -> None:
+    """Place the images that waited ``prior_only_after_steps`` steps from their priors alone.
+
+    In the geo frame each is solved on its own, outside the map (see the module docstring).
+    """
+    for img in m.by_idx:
+        if img.state != WAITING:
+            continue
+        img.steps_waited += 1
+        if img.prior is None or img.steps_waited <= m.cfg.prior_only_after_steps:
+            continue
+        img.state = PRIOR_ONLY
+        img.n_map_matches = 0
+        res.prior_only.append(img.obs.image_id)
+        keep(m, img)
+        if m.geo:
+            place(m, img)
 
 
 def place(m: MapState, img: ImageRecord) -> bool:

@@ -1,0 +1,215 @@
+"""The mapper's components one by one: observation store, triangulation, prior gate, rekeying.
+
+The behavioural tests (test_mapping, test_revisits, test_mapper_crash) drive the whole mapper;
+these check each part's own contract on small inputs, and the invariants that tie the parts
+together on a full run (the store and the graph's projection factors are one relation; pose
+variables are the registered images).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from cvdsfm_ros.core.adapters import gtsam_adapter as ga
+from cvdsfm_ros.core.mapping import Mapper, MapperConfig, PriorObservation, StepResult
+from cvdsfm_ros.core.mapping import prior_factors as pf
+from cvdsfm_ros.core.mapping import priors as pr
+from cvdsfm_ros.core.mapping import registration, triangulation
+from cvdsfm_ros.core.mapping.observations import Observations
+from cvdsfm_ros.core.mapping.state import (PRIOR_ONLY, REGISTERED, ImageObservation,
+                                           ImageRecord, ImageState, MapState)
+from cvdsfm_ros.core.mapping.tracks import projection_matrix
+from cvdsfm_ros.core.types import GROUND
+from test_mapping import feed, make_problem
+
+
+@pytest.fixture(scope='module')
+def run():
+    """Run the mapper on synthetic correspondences (26 images, ground and drones)."""
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
+    m = Mapper(MapperConfig())
+    feed(m, prob)
+    return prob, m
+
+
+# ---------------------------------------------------------------- observation store
+def test_observation_store_keeps_its_two_indexes_in_step():
+    """Observing, unobserving, retiring change both indexes; violations() finds a break."""
+    obs = Observations()
+    for i in range(3):
+        obs.add_image(i, 5)
+    a, b = obs.new_landmark(), obs.new_landmark()
+    obs.observe(a, 0, 1)
+    obs.observe(a, 1, 4)
+    obs.observe(b, 2, 0)
+    assert obs.track(a) == {0: 1, 1: 4} and obs.landmarks_of(1).tolist() == [-1] * 4 + [a]
+    assert obs.violations() == []
+    obs.unobserve(a, 0)
+    assert obs.track(a) == {1: 4} and obs.lm_of[0][1] == -1 and obs.violations() == []
+    obs.retire(a)
+    assert not obs.has(a) and obs.lm_of[1][4] == -1 and len(obs) == 1
+    obs.lm_of[0][2] = b  # a table entry the landmark does not list
+    assert len(obs.violations()) == 1
+    obs.lm_of[0][2] = -1
+    # a localized image's lookup is one-sided by design; live() masks retired landmarks
+    obs.set_lookup(1, np.array([0, 3]), np.array([b, a]))
+    assert obs.violations(lookups=[1]) == [] and len(obs.violations()) == 2
+    assert obs.live(obs.landmarks_of(1, np.array([0, 3]))).tolist() == [True, False]
+    # after a rebuild: landmarks the graph lost go, and observations without a factor
+    c = obs.new_landmark()
+    obs.observe(c, 0, 0)
+    obs.observe(c, 2, 3)
+    obs.retire_missing(lambda lm: lm != b, kept={(c, 0)})
+    assert not obs.has(b) and obs.track(c) == {0: 0} and obs.lm_of[2][3] == -1
+
+
+def test_store_and_projection_factors_are_one_relation(run):
+    """Every projection factor is an observation of the store and the other way round."""
+    _, m = run
+    s = m.state
+    factors = {(f.data['lm'], f.data['img'], f.data['kp']) for f in s.graph.specs.values()
+               if f.kind == 'proj'}
+    stored = {(lm, i, kp) for lm, t in s.obs.tracks_of.items() for i, kp in t.items()}
+    assert factors == stored and len(stored) > 1000
+    assert s.obs.violations(s.loc_kept) == []
+    for f in s.graph.specs.values():
+        if f.kind == 'proj':
+            assert f.keys == (s.by_idx[f.data['img']].key, ga.landmark_key(f.data['lm']))
+
+
+def test_pose_variables_are_the_registered_images(run):
+    """One stable key per image; no variable of an image that is not registered (no orphan)."""
+    _, m = run
+    s = m.state
+    keys = {int(k) for k in s.graph.estimate.keys() if ga.is_pose_key(k)}
+    assert keys == {img.key for img in s.by_idx if img.state == REGISTERED}
+    assert any(img.state == PRIOR_ONLY for img in s.by_idx) or s.num_pieces >= 1
+    assert len({img.key for img in s.by_idx}) == len(s.by_idx)
+
+
+# ---------------------------------------------------------------- triangulation
+def test_triangulated_landmarks_reproject_and_bad_points_are_refused(run):
+    """Landmarks of the map reproject in their images; check_point refuses a bad point."""
+    _, m = run
+    s = m.state
+    errs = triangulation.reprojection_errors(
+        s, [i for i, f in s.graph.specs.items() if f.kind == 'proj'])
+    assert np.all(np.isfinite(errs)) and np.all(errs <= s.cfg.max_reproj_px + 1e-6)
+    # a landmark seen three times: its exact pixels give it back; one view 25 px off, none
+    lm = next(j for j, t in s.obs.tracks_of.items() if len(t) >= 3)
+    views = [s.by_idx[i] for i in sorted(s.obs.track(lm))[:3]]
+    X = s.graph.point(ga.landmark_key(lm))  # noqa: N806
+    Ps = np.stack([projection_matrix(s.K(i), s.current_T(i)) for i in views])  # noqa: N806
+    uv = np.array([(P @ np.r_[X, 1.0])[:2] / (P @ np.r_[X, 1.0])[2] for P in Ps])
+    centers = np.stack([s.current_T(i)[:3, 3] for i in views])
+    got = triangulation.check_point(s, Ps, uv, centers, 0.0)
+    assert got is not None and np.allclose(got, X, atol=1e-6)
+    assert triangulation.check_point(s, Ps, uv + [[0, 0], [0, 0], [25.0, 25.0]], centers,
+                                     0.0) is None
+    assert triangulation.check_point(s, Ps, uv, centers, 179.0) is None  # too small an angle
+
+
+# ---------------------------------------------------------------- prior gate
+def _gate_state():
+    s = MapState(MapperConfig(trust_pnp_inliers=40))
+    o = ImageObservation('a', 'car0', GROUND, 1, None, 640, 480, np.zeros((0, 2)))
+    img = ImageRecord(0, o, s.cameras.for_image(o))
+    img.prior = PriorObservation('a', 10.0, 5.0, 0.3, np.diag([1.0, 1.0, np.radians(3) ** 2]),
+                                 gps_enu_m=np.array([10.0, 5.0, 1.6]),
+                                 gps_sigma_m=np.array([3.0, 3.0, 5.0]))
+    return s, img
+
+
+def _pose(x, y, yaw):
+    T = np.eye(4)  # noqa: N806
+    T[:3, :3] = pr.nominal_rotation(yaw, 0.0)
+    T[:3, 3] = [x, y, 1.6]
+    return T
+
+
+def test_prior_gate_accepts_rejects_and_lets_pnp_with_gps_overrule():
+    """d^2 within the gate: accepted; beyond it rejected, unless many inliers and GPS agree."""
+    s, img = _gate_state()
+    res = StepResult()
+    assert pf.gate_d2(s, img, _pose(10.0, 5.0, 0.3)) == pytest.approx(0.0, abs=1e-9)
+    assert registration.prior_agrees(s, img, _pose(11.0, 5.5, 0.32), 20, res)
+    far = _pose(16.0, 5.0, 0.3)  # 6 sigma off the prior, 2 sigma off the GPS
+    assert pf.gate_d2(s, img, far) == pytest.approx(36.0, rel=1e-6)
+    assert s.cfg.max_prior_mahalanobis_sq < 36.0
+    assert not registration.prior_agrees(s, img, far, 20, res)
+    assert res.rejected == ['a'] and s.num_rejected == 1 and not img.prior_outlier
+    assert registration.prior_agrees(s, img, far, 40, res)  # strong PnP that GPS backs
+    assert img.prior_outlier and s.num_rejected == 1
+    img.prior_outlier = False
+    very_far = _pose(30.0, 5.0, 0.3)  # outside the GPS gate too: rejected however strong
+    assert not registration.prior_agrees(s, img, very_far, 400, res) and s.num_rejected == 2
+
+
+def test_prior_factors_weigh_by_matches_and_skip_an_overruled_prior():
+    """The paper's w = 1 / (1 + alpha N): a well-matched image leans less on its prior."""
+    s, img = _gate_state()
+    img.n_map_matches = 0
+    few = {f.kind: f for f in pf.prior_specs(s, img, img.key, [])}
+    img.n_map_matches = 200
+    many = {f.kind: f for f in pf.prior_specs(s, img, img.key, [])}
+    assert set(few) == {'xy_yaw', 'trans_prior'}
+    ratio = np.trace(many['xy_yaw'].data['cov']) / np.trace(few['xy_yaw'].data['cov'])
+    assert ratio == pytest.approx(1.0 + s.cfg.alpha * 200)
+    img.prior_outlier = True
+    assert {f.kind for f in pf.prior_specs(s, img, img.key, [])} == {'trans_prior'}
+
+
+# ---------------------------------------------------------------- persistence
+def test_save_load_round_trip_keeps_every_image_field(run, tmp_path):
+    """Every field of every image record survives a save / load, and the store with it."""
+    _, m = run
+    m.save(tmp_path / 'map')
+    m2 = Mapper.load(tmp_path / 'map')
+    for a, b in zip(m.state.by_idx, m2.state.by_idx):
+        for f in dataclasses.fields(ImageRecord):
+            va, vb = getattr(a, f.name), getattr(b, f.name)
+            if f.name == 'obs':
+                for g in dataclasses.fields(ImageObservation):
+                    x, y = getattr(va, g.name), getattr(vb, g.name)
+                    assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
+            elif f.name == 'prior':
+                assert (va is None) == (vb is None)
+            elif isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
+                assert np.allclose(va, vb), f.name
+            else:
+                assert va == vb, (f.name, va, vb)
+    assert m2.state.obs.tracks_of == m.state.obs.tracks_of
+    assert isinstance(m2.state.by_idx[0].state, ImageState)
+
+
+def test_a_format_1_map_is_renumbered_by_image(run, tmp_path):
+    """A map saved when pose variables were numbered by slot loads with the same poses."""
+    _, m = run
+    d = tmp_path / 'map'
+    m.save(d)
+    meta = json.loads((d / 'mapper.json').read_text())
+    reg = [n for n, im in enumerate(meta['images']) if im['state'] == 'registered']
+    slot = {n: len(reg) - 1 - r for r, n in enumerate(reg)}  # another numbering than idx
+    old_key = {ga.pose_key(n): ga.pose_key(slot[n]) for n in reg}
+    for n, im in enumerate(meta['images']):
+        im['slot'] = slot.get(n)
+    for _, js in meta['specs']:
+        js['keys'] = [old_key.get(k, k) for k in js['keys']]
+    meta['format'] = 1
+    (d / 'mapper.json').write_text(json.dumps(meta))
+    with np.load(d / 'arrays.npz') as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays['pose_keys'] = np.array([old_key.get(int(k), int(k)) for k in arrays['pose_keys']],
+                                   dtype=np.uint64)
+    with open(d / 'arrays.npz', 'wb') as f:
+        np.savez_compressed(f, **arrays)
+    m2 = Mapper.load(d)
+    before, after = m.poses(with_covariance=False), m2.poses(with_covariance=False)
+    assert set(after) == set(before)
+    for i in before:
+        assert np.allclose(after[i].T_map_cam, before[i].T_map_cam, atol=0.03), i
+    assert m2.state.obs.violations(m2.state.loc_kept) == []
