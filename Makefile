@@ -9,7 +9,7 @@ DEPS_STAMP := $(VENV)/.cvdsfm-deps
 INSTALL_STAMP := $(VENV)/.cvdsfm-installed
 SOURCES := $(shell find cvdsfm_ros msg srv config launch cmake -type f -not -path '*/__pycache__/*' 2>/dev/null)
 
-.PHONY: all venv install test lint demo bench clean distclean
+.PHONY: all venv install test test-slow test-all lint demo bench clean distclean
 
 all: install
 
@@ -56,7 +56,14 @@ $(INSTALL_STAMP): $(DEPS_STAMP) CMakeLists.txt package.xml setup.py setup.cfg $(
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation .
 	@touch $@
 
+# `make test`: everything but the tests marked slow (a few minutes on 2 cores); CI runs both.
 test: install
+	bash .ci/pytest.sh -m "not slow"
+
+test-slow: install
+	bash .ci/pytest.sh -m slow
+
+test-all: install
 	bash .ci/pytest.sh
 
 lint: install
