@@ -509,6 +509,7 @@ def test_local_relinearization_stays_at_the_optimum():
         assert 0.67 < ratio < 1.5
 
 
+@pytest.mark.slow
 def test_disconnected_streams_grow_separate_pieces_in_the_geo_frame():
     """No ground-aerial matches: each stream seeds its own piece; both come out geo-located.
 
@@ -538,6 +539,7 @@ def test_disconnected_streams_grow_separate_pieces_in_the_geo_frame():
     assert counts[True][GROUND] >= 20 and counts[True][AERIAL] >= 9, counts
 
 
+@pytest.mark.slow
 def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
     """A prior 15 m off with a 1 m sigma: PnP with many inliers and the GPS overrule it.
 
@@ -566,6 +568,7 @@ def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
             assert m.status()['rejected'] >= 1
 
 
+@pytest.mark.slow
 def test_duplicate_landmarks_merge_where_pieces_meet():
     """Even and odd ground images build two overlapping pieces; bridging images merge them."""
     prob = make_problem(n_ground=30, n_aerial=0, n_points=3000, seed=8)
@@ -591,6 +594,7 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
     assert err[True] < err[False] < 1.0  # measured 0.44 m merged, 0.61 m not
 
 
+@pytest.mark.slow
 def test_focal_of_an_uncalibrated_camera_is_refined():
     """No CameraInfo and a focal 20% off f_init: batch refinement finds it, ground improves."""
     prob = make_problem(n_ground=30, n_aerial=10, n_points=4000, seed=9, focal_scale=0.8,
