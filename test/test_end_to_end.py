@@ -54,6 +54,10 @@ def test_offline_run_meets_bounds(offline):
     report = json.loads((offline / 'report.json').read_text())
     _check_report(report)
     assert report['run']['gps_input'] == "the dataset's own"
+    lat = report['run']['latency_to_first_pose']  # arrival -> first pose, per image
+    assert lat['posed'] == report['estimated']
+    assert 0.0 < lat['p50_s'] <= lat['p95_s'] <= lat['max_s']
+    assert 'first pose: median' in (offline / 'report.md').read_text()
     for name in ('poses.csv', 'poses.tum', 'top_view.png', 'report.md'):
         assert (offline / name).is_file(), name
 

@@ -213,3 +213,25 @@ def test_a_format_1_map_is_renumbered_by_image(run, tmp_path):
     for i in before:
         assert np.allclose(after[i].T_map_cam, before[i].T_map_cam, atol=0.03), i
     assert m2.state.obs.violations(m2.state.loc_kept) == []
+
+
+def test_status_message_says_what_waits():
+    """The status names a wait for a global update only while images wait for one."""
+    prob = make_problem(n_ground=12, n_aerial=0, n_points=1500, seed=6)
+    m = Mapper(MapperConfig(global_update_fraction=0.5))
+    saw_waiting = False
+    for k, im in enumerate(prob.images):
+        m.add_image(im)
+        m.add_prior(prob.priors[im.image_id])
+        for a, b, idx, mask in prob.matches:
+            if max(a, b) == k:
+                m.add_matches(a, b, idx, mask)
+        m.step()
+        st = m.status()
+        waiting = 'waiting for the next global update' in st['message']
+        assert waiting == (st['deferred_images'] > 0), st
+        saw_waiting |= waiting
+    m.step()  # idle: the deferred images go to iSAM2
+    st = m.status()
+    assert saw_waiting and st['deferred_images'] == 0
+    assert 'global update' not in st['message'] and 'map pieces' in st['message']

@@ -11,7 +11,7 @@ from conftest import REPO, child_env
 
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is a required dependency')
 
-from cvdsfm_ros.nodes.configs import node_parameters  # noqa: E402
+from cvdsfm_ros.nodes.configs import is_live, node_parameters  # noqa: E402
 
 NODE_CLASSES = {
     'tile_server': 'TileServer',
@@ -32,32 +32,66 @@ def ros_context():
 @pytest.mark.ros
 @pytest.mark.parametrize('node_name', sorted(NODE_CLASSES))
 def test_node_declares_its_config(ros_context, node_name):
-    """Every config field is a parameter with a description; a value off its range is refused."""
+    """Every field is a described parameter, read-only unless the node applies it at runtime.
+
+    A live parameter off its range is refused, and so is any value of a read-only one.
+    """
     module = importlib.import_module(f'cvdsfm_ros.nodes.{node_name}')
     node = getattr(module, NODE_CLASSES[node_name])()
     try:
         declared = {p for p in node._parameters}
-        probe = None
+        probe = fixed = None
         for prefix, cls in node_parameters()[node_name]:
             for f in dataclasses.fields(cls):
                 name = prefix + f.name
                 assert name in declared, name
                 desc = node.describe_parameter(name)
                 assert desc.description, f'{name} has no description'
-                lo = f.metadata.get('min')
-                if lo is not None and not f.metadata.get('read_only') and probe is None:
-                    probe = (name, f.metadata['max'], lo)
-        assert probe is not None, 'expected at least one ranged, writable parameter'
-        name, hi, lo = probe
-        bad = float(hi) * 10 + 1 if isinstance(hi, float) else int(hi) * 10 + 1
-        result = node.set_parameters([rclpy.parameter.Parameter(name, value=bad)])[0]
-        assert not result.successful
-        assert node.get_parameter(name).value != bad
+                assert desc.read_only == (not is_live(node_name, prefix, f)), name
+                lo, hi = f.metadata.get('min'), f.metadata.get('max')
+                if (lo is not None or hi is not None) and probe is None and not desc.read_only:
+                    bad = hi * 10 + 1 if hi is not None else lo - 10 * abs(lo) - 1
+                    probe = (name, type(getattr(cls(), f.name))(bad))  # off its range
+                if desc.read_only and fixed is None and isinstance(getattr(cls(), f.name), str):
+                    fixed = (name, 'x')  # any value: read-only
+        for name, bad in [p for p in (probe, fixed) if p is not None]:
+            result = node.set_parameters([rclpy.parameter.Parameter(name, value=bad)])[0]
+            assert not result.successful and result.reason, name
+            assert node.get_parameter(name).value != bad
+        assert fixed is not None
+        if node_name in ('tile_server', 'feature_matcher', 'mapper'):
+            assert probe is not None, 'expected a ranged parameter settable at runtime'
     finally:
         close = getattr(node, 'close', None)
         if close:
             close()
         node.destroy_node()
+
+
+@pytest.mark.ros
+def test_runtime_parameters_take_effect(ros_context):
+    """A live parameter set on the running node changes what it does; a read-only one fails."""
+    from rclpy.parameter import Parameter
+    from cvdsfm_ros.nodes.mapper import MapperNode
+    from cvdsfm_ros.nodes.tile_server import TileServer
+    tiles = TileServer()
+    mapper = MapperNode()
+    try:
+        assert tiles.set_parameters([Parameter('tile_width_px', value=64)])[0].successful
+        assert tiles.cfg.tile_width_px == 64
+        assert not tiles.set_parameters([Parameter('raster_path', value='/x.tif')])[0].successful
+        assert mapper.mapper is not None
+        ok = mapper.set_parameters([Parameter('mapping.max_prior_mahalanobis_sq', value=9)])[0]
+        assert ok.successful and mapper.mapper.state.cfg.max_prior_mahalanobis_sq == 9.0
+        refused = mapper.set_parameters([Parameter('mapping.pixel_sigma_px', value=2.0)])[0]
+        assert not refused.successful and 'read-only' in refused.reason.lower()
+        assert mapper.mapper.state.cfg.pixel_sigma_px == 1.0
+    finally:
+        for node in (tiles, mapper):
+            close = getattr(node, 'close', None)
+            if close:
+                close()
+            node.destroy_node()
 
 
 @pytest.mark.ros

@@ -350,6 +350,7 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
                                   for k, v in pipe.timings_s.items()},
             'failed_images': len({f['image'] for f in failures}), 'failures': list(failures),
             'front_end_from_cache': int(cached), 'interrupted': interrupted,
+            'latency_to_first_pose': pipe.latency_summary(),
             'terrain': _terrain_text(pipe)}
     result = json.loads(report.to_json())
     result['run'] = meta
@@ -361,6 +362,10 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
     if args.set:
         md += f'settings: {", ".join(args.set)}\n'
     md += f'terrain heights: {meta["terrain"]}\n'
+    lat = meta['latency_to_first_pose']
+    if lat['posed']:
+        md += (f'latency from an image\'s arrival to its first pose: median {lat["p50_s"]:.2f} s, '
+               f'p95 {lat["p95_s"]:.2f} s, max {lat["max_s"]:.2f} s ({lat["posed"]} posed)\n')
     if failures:
         md += f'\n{meta["failed_images"]} image(s) with errors (the run went on):\n'
         md += ''.join(f'- {f["image"]} ({f["stage"]}): {f["error"]}\n' for f in failures)

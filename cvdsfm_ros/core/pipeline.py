@@ -201,6 +201,9 @@ class LocalizationPipeline:
         self.timings_s: Dict[str, List[float]] = {'features': [], 'matching': [],
                                                   'crossview': [], 'mapper': []}
         self.failures: List[tuple] = []  # (image id, stage, message) of errors survived
+        # per image: seconds from the start of its processing to its first pose
+        self.latency_s: Dict[Any, float] = {}
+        self._arrived_s: Dict[Any, float] = {}
         self.last_frontend: Optional[tuple] = None  # (features, estimate) of the last image
 
     def cross_view(self, item: ImageInput) -> Any:
@@ -235,6 +238,7 @@ class LocalizationPipeline:
         """
         from cvdsfm_ros.core.mapping import ImageObservation
         t0 = time.perf_counter()
+        self._arrived_s.setdefault(item.image_id, t0)
         K = item.intrinsics.K if item.intrinsics is not None else None  # noqa: N806
         fi = self.front.image(item.image_id, item.vehicle, item.kind, item.image, K, None,
                               item.heading_rad, self._attitude(item), features)
@@ -277,9 +281,26 @@ class LocalizationPipeline:
         if not step:
             return None
         t0 = time.perf_counter()
-        result = self.mapper.step()
+        result = self._step()
         self.timings_s['mapper'].append(time.perf_counter() - t0)
         return result
+
+    def _step(self) -> Any:
+        result = self.mapper.step()
+        now = time.perf_counter()
+        for image_id in result.changed:
+            if image_id not in self.latency_s and image_id in self._arrived_s:
+                self.latency_s[image_id] = now - self._arrived_s[image_id]
+        return result
+
+    def latency_summary(self) -> Dict[str, Any]:
+        """Seconds from an image's arrival to its first pose: median, p95, max, count."""
+        v = np.array(list(self.latency_s.values()), float)
+        if not len(v):
+            return {'p50_s': None, 'p95_s': None, 'max_s': None, 'posed': 0}
+        return {'p50_s': round(float(np.median(v)), 3),
+                'p95_s': round(float(np.percentile(v, 95)), 3),
+                'max_s': round(float(v.max()), 3), 'posed': int(len(v))}
 
     def _attitude(self, item: ImageInput) -> Any:
         """Return the camera's tilt and height above the ground where known, else None."""
@@ -297,4 +318,4 @@ class LocalizationPipeline:
     def finish(self, extra_steps: int = 3) -> None:
         """Give waiting images more chances once everything has arrived."""
         for _ in range(extra_steps):
-            self.mapper.step()
+            self._step()

@@ -63,8 +63,11 @@ _FAR = 1.0e300  # the far end of a float range open on that side
 _FAR_INT = 2 ** 62
 
 
-def descriptor_for(cls: type, f: dataclasses.Field) -> ParameterDescriptor:
-    """Build the ROS parameter descriptor of one config field from its type and metadata."""
+def descriptor_for(cls: type, f: dataclasses.Field, live: bool = True) -> ParameterDescriptor:
+    """Build the ROS parameter descriptor of one config field from its type and metadata.
+
+    Read-only unless ``live`` (the node applies it when set) and not marked read_only.
+    """
     t = field_type(cls, f)
     meta = f.metadata
     if typing.get_origin(t) in (tuple, list):
@@ -73,7 +76,7 @@ def descriptor_for(cls: type, f: dataclasses.Field) -> ParameterDescriptor:
         ptype = _ROS_TYPES[t]
     desc = ParameterDescriptor(name=f.name, type=ptype,
                                description=meta.get('help', ''),
-                               read_only=bool(meta.get('read_only', False)))
+                               read_only=bool(meta.get('read_only', False)) or not live)
     lo, hi = meta.get('min'), meta.get('max')
     if lo is not None or hi is not None:  # a half-open range gets the type's far end
         if t is float:
@@ -97,8 +100,10 @@ def declare_config(node: Node, cls: Type[C], prefix: str = '',
     """Declare one ROS parameter per field of ``cls`` and return the resulting config.
 
     Values come from the node's parameter overrides (YAML / command line) or the dataclass
-    defaults; each is validated like the core validates it. A set-parameters callback rejects
-    bad values later on and, for accepted ones, rebuilds the config and calls ``on_change``.
+    defaults; each is validated like the core validates it. Without ``on_change`` every
+    parameter is read-only (the node reads it at start-up); with it, the fields not marked
+    read_only may be set at runtime: a set-parameters callback rejects bad values and, for
+    accepted ones, rebuilds the config and calls ``on_change`` with it.
     """
     defaults = cls()  # every config dataclass has defaults for all fields
     names: Dict[str, str] = {}
@@ -106,7 +111,7 @@ def declare_config(node: Node, cls: Type[C], prefix: str = '',
         pname = prefix + f.name
         names[pname] = f.name
         default = getattr(defaults, f.name)
-        desc = descriptor_for(cls, f)
+        desc = descriptor_for(cls, f, live=on_change is not None)
         if isinstance(default, tuple):
             # An empty list does not tell ROS its element type: declare the type instead.
             default = list(default) if default else Parameter.Type(desc.type)

@@ -113,13 +113,15 @@ class TileServerConfig:
     """Parameters of the tile_server node."""
 
     raster_path: str = _f('', 'georeferenced satellite raster (GeoTIFF), any CRS',
-                          read_only=True)
+                          read_only=True)  # the others apply to the next request
     tile_width_px: int = _f(512, 'width of served tiles', min=16, max=8192)
     tile_height_px: int = _f(512, 'height of served tiles', min=16, max=8192)
     meters_per_pixel: float = _f(0.0, 'ground sampling of served tiles (0: the raster own)',
                                  min=0.0, max=100.0)
-    tile_topic: str = _f('satellite/tile', 'latched topic of the tile around the datum')
-    service_name: str = _f('satellite/get_tile', 'service answering GetTile requests')
+    tile_topic: str = _f('satellite/tile', 'latched topic of the tile around the datum',
+                         read_only=True)
+    service_name: str = _f('satellite/get_tile', 'service answering GetTile requests',
+                           read_only=True)
 
 
 @dataclass(frozen=True)
@@ -284,6 +286,20 @@ CORE_CONFIGS = {
         ('crossview.ground.', 'cvdsfm_ros.core.crossview.config', 'GroundConfig')],
     'mapper': [('mapping.', 'cvdsfm_ros.core.mapping', 'MapperConfig')],
 }
+
+
+# The configs a node applies when they are set at runtime (node -> prefixes); every other
+# parameter, and a field marked read_only, is declared read-only (it is read at start-up).
+LIVE_CONFIGS: Dict[str, Tuple[str, ...]] = {
+    'tile_server': ('',),
+    'feature_matcher': ('pairs.',),
+    'mapper': ('mapping.',),
+}
+
+
+def is_live(node: str, prefix: str, f: Any) -> bool:
+    """Whether a node applies parameter ``prefix + f.name`` when it is set at runtime."""
+    return prefix in LIVE_CONFIGS.get(node, ()) and not f.metadata.get('read_only', False)
 
 
 def node_parameters() -> Dict[str, List[Tuple[str, type]]]:

@@ -82,7 +82,7 @@ class FeatureMatcher(Node):
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
             from cvdsfm_ros.core.features.config import PairConfig
             self.feature_cfg = declare_config(self, FeatureConfig, 'features.')
-            self.pair_cfg = declare_config(self, PairConfig, 'pairs.')
+            self.pair_cfg = declare_config(self, PairConfig, 'pairs.', on_change=self._set_pairs)
             self.pipeline = get_pipeline(self.cfg.preset, self.feature_cfg)
             from cvdsfm_ros.core.features.frontend import FrontEnd
             self.front = FrontEnd(self.pipeline, self.pair_cfg, self.feature_cfg)
@@ -98,6 +98,14 @@ class FeatureMatcher(Node):
         self.diagnostics = Diagnostics(self, self.cfg.status_period_s, self._health)
         self.get_logger().info(f'ready: preset {self.cfg.preset}, vehicles '
                                f'{", ".join(self.vehicles.names)}')
+
+    def _set_pairs(self, cfg: Any) -> None:
+        """Apply pairs.* set at runtime: pair selection and matching of the next images."""
+        self.pair_cfg = cfg
+        front = getattr(self, 'front', None)
+        if front is not None:
+            front.cfg = cfg
+        self.get_logger().info('pair parameters changed at runtime')
 
     def _subscribe(self) -> None:
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,

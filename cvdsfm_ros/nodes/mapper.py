@@ -91,7 +91,8 @@ class MapperNode(Node):
         restored: Dict[str, Any] = {}
         try:
             from cvdsfm_ros.core.mapping import Mapper, MapperConfig
-            self.mapper_cfg = declare_config(self, MapperConfig, 'mapping.')
+            self.mapper_cfg = declare_config(self, MapperConfig, 'mapping.',
+                                             on_change=self._set_mapping)
             if not self.cfg.load_dir:
                 self.mapper = Mapper(self.mapper_cfg)
         except ConfigError:  # a bad parameter value: the node refuses to start
@@ -241,6 +242,19 @@ class MapperNode(Node):
             self.dirty = True
 
     # --- optimization and outputs ---------------------------------------------------------
+    def _set_mapping(self, cfg: Any) -> None:
+        """Apply mapping.* set at runtime: thresholds and weights read at each use.
+
+        The fields that shape the map's structures (read_only) cannot be set. The config is
+        swapped without the step lock, so a parameter request never waits for a global update;
+        a step under way may see the new values from its next read on.
+        """
+        self.mapper_cfg = cfg
+        mapper = self.mapper
+        if mapper is not None:
+            mapper.state.cfg = cfg
+        self.get_logger().info('mapping parameters changed at runtime')
+
     def _step_loop(self, period_s: float = 0.2) -> None:
         """Run :meth:`_step` every ``period_s`` until the node closes."""
         while not self._stop_steps.wait(period_s):

@@ -18,7 +18,7 @@ class TileServer(Node):
 
     def __init__(self) -> None:
         super().__init__('tile_server')
-        self.cfg = declare_config(self, TileServerConfig)
+        self.cfg = declare_config(self, TileServerConfig, on_change=self._set_cfg)
         self.datum_cfg = declare_config(self, DatumConfig, 'datum.')
         from cvdsfm_ros.msg import SatelliteTile
         from cvdsfm_ros.srv import GetTile
@@ -42,6 +42,12 @@ class TileServer(Node):
                 self.get_logger().info(
                     f'serving {self.cfg.raster_path}; published the tile at the datum on '
                     f'{self.tile_pub.topic_name}')
+
+    def _set_cfg(self, cfg: TileServerConfig) -> None:
+        """Apply tile size and sampling set at runtime (to the next request)."""
+        self.cfg = cfg
+        self.get_logger().info(f'tiles now {cfg.tile_width_px}x{cfg.tile_height_px} px, '
+                               f'{cfg.meters_per_pixel or "raster"} m/px')
 
     def _open_raster(self) -> Optional[Any]:
         if not self.cfg.raster_path:

@@ -67,7 +67,7 @@ class PairConfig:
     ground_plane_gsd_m: float = field(default=0.05, metadata={
         'help': 'also match bird\'s-eye views (images rectified onto the ground plane by their '
                 'gimbal/IMU tilt and height) at this ground sampling distance, SIFT; '
-                '0 = off', 'min': 0.0, 'max': 1.0})
+                '0 = off', 'min': 0.0, 'max': 1.0, 'read_only': True})
     ground_plane_min_tilt_deg: float = field(default=20.0, metadata={
         'help': 'bird\'s-eye views are matched for pairs in which one camera looks this far '
                 'or more from nadir (nadir pairs match well as they are)',

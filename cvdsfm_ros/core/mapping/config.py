@@ -15,7 +15,8 @@ class MapperConfig:
     """Parameters of :class:`cvdsfm_ros.core.mapping.Mapper`."""
 
     use_prior_factors: bool = _f(True, 'priors as factors (full system); false = Variant A: '
-                                       'local map, Sim(3)-aligned to the priors for output')
+                                       'local map, Sim(3)-aligned to the priors for output',
+                                 read_only=True)
     # initialization
     init_min_inliers: int = _f(30, 'essential-matrix inliers needed by the initial pair', 8)
     init_min_baseline_sigmas: float = _f(2.0, 'prior baseline of the initial pair in prior sigmas '
@@ -76,8 +77,9 @@ class MapperConfig:
     merge_landmarks: bool = _f(True, 'merge landmarks that new matches show to be one point '
                                      '(where map pieces meet)')
     max_track_len: int = _f(50, 'union-find tracks longer than this are split', 2)
-    pixel_sigma_px: float = _f(1.0, 'reprojection noise sigma', 0.01)
-    huber_k: float = _f(1.345, 'Huber threshold in sigmas for reprojection factors', 0.1)
+    pixel_sigma_px: float = _f(1.0, 'reprojection noise sigma', 0.01, read_only=True)
+    huber_k: float = _f(1.345, 'Huber threshold in sigmas for reprojection factors', 0.1,
+                        read_only=True)
     # priors (paper's L_T)
     lambda_t: float = _f(1.0, 'scale of the x/y/yaw prior information', 0.0)
     lambda_R: float = _f(0.1, 'scale of the relative-yaw prior information', 0.0)  # noqa
@@ -86,11 +88,12 @@ class MapperConfig:
     beta: float = _f(0.01, 'w_ij = 1 / (1 + beta N_matches_ij)', 0.0)
     ground_height_m: float = _f(0.0, 'terrain height (ENU up) where neither a DEM nor the data '
                                      '(GPS altitudes of ground cameras, drone GPS minus AGL) '
-                                     'say otherwise', -1e4, 1e4)
+                                     'say otherwise', -1e4, 1e4, read_only=True)
     terrain_radius_m: float = _f(30.0, 'terrain heights from the data: samples weigh in by '
-                                       'exp(-d^2 / 2 r^2) of their horizontal distance', 1.0)
+                                       'exp(-d^2 / 2 r^2) of their horizontal distance', 1.0,
+                                 read_only=True)
     terrain_floor_sigma_m: float = _f(0.5, 'least uncertainty of a terrain height from the '
-                                           'data (slopes, mounting heights)', 0.01)
+                                           'data (slopes, mounting heights)', 0.01, read_only=True)
     ground_camera_height_m: float = _f(2.0, 'ground camera height above terrain', 0.0)
     ground_z_sigma_m: float = _f(2.0, 'weak z prior sigma, ground cameras', 0.01)
     ground_pitch_deg: float = _f(0.0, 'nominal pitch below horizon, ground cameras', -90, 90)
@@ -107,30 +110,34 @@ class MapperConfig:
     align_min_priors: int = _f(3, 'priors/GPS needed for the Sim(3) alignment (Variant A)', 3)
     align_min_spread_m: float = _f(5.0, 'RMS spread of those positions needed', 0.0)
     # iSAM2
-    relinearize_threshold: float = _f(0.01, 'iSAM2 relinearizeThreshold', 0.0)
+    relinearize_threshold: float = _f(0.01, 'iSAM2 relinearizeThreshold', 0.0, read_only=True)
     landmark_relinearize_threshold_m: float = _f(0.1, 'iSAM2 relinearize threshold of '
-                                                      'landmarks (0 = same as poses)', 0.0)
+                                                      'landmarks (0 = same as poses)', 0.0,
+                                                 read_only=True)
     relinearize_translation_m: float = _f(0.05, 'iSAM2 relinearize threshold of pose '
-                                                'translations (0 = same as rotations)', 0.0)
-    relinearize_skip: int = _f(1, 'iSAM2 relinearizeSkip', 1)
+                                                'translations (0 = same as rotations)', 0.0,
+                                          read_only=True)
+    relinearize_skip: int = _f(1, 'iSAM2 relinearizeSkip', 1, read_only=True)
     landmarks_before_poses: bool = _f(True, 'iSAM2 ordering: landmarks eliminated before poses '
                                             '(Schur order; smaller root, cheaper marginals '
-                                            'once loops close)')
+                                            'once loops close)', read_only=True)
     extra_updates: int = _f(0, 'extra iSAM2 update() calls per step', 0)
-    post_updates: int = _f(1, 'extra iSAM2 update() calls after each factor addition', 0)
+    post_updates: int = _f(1, 'extra iSAM2 update() calls after each factor addition', 0,
+                           read_only=True)
     far_relinearize_factor: float = _f(5.0, 'local relinearization: poses outside the new '
                                             'factors are relinearized only once their rotation '
                                             'delta passes this many thresholds (0 = off, '
-                                            'plain iSAM2)', 0.0)
+                                            'plain iSAM2)', 0.0, read_only=True)
     far_relinearize_translation_m: float = _f(1.0, 'local relinearization: translation delta '
                                                    'that releases a held pose or landmark',
-                                              0.0)
+                                              0.0, read_only=True)
     global_update_fraction: float = _f(0.05, 'deferred iSAM2 updates: a registered image is '
                                              'refined locally (its pose and new landmarks, the '
                                              'map held) and the factors of new images go to '
                                              'iSAM2 together once they reach this fraction of '
                                              'the images in it, or at an idle step (0 = every '
-                                             'image at once, plain iSAM2)', 0.0, 10.0)
+                                             'image at once, plain iSAM2)', 0.0, 10.0,
+                                       read_only=True)
     local_refine_iterations: int = _f(5, 'LM iterations of that local refinement', 1)
     global_update_post_updates: int = _f(1, 'extra iSAM2 update() calls after a global update '
                                             '(the new variables arrive locally refined)', 0)
@@ -141,11 +148,12 @@ class MapperConfig:
                                               'poses in one pass after each global update, up '
                                               'to this many poses (two dense (6 n)^2 '
                                               'matrices; beyond it, or 0: iSAM2 pose by pose, '
-                                              'refreshed as below)', 0)
+                                              'refreshed as below)', 0, read_only=True)
     covariance_refresh_per_step: int = _f(2, 'cached marginals recomputed per step besides '
                                              'new poses: stale ones (touched by new factors) '
                                              'first, then the oldest', 0)
     covariance_refresh_idle: int = _f(20, 'cached marginals recomputed per idle step (one '
                                           'that added nothing)', 0)
-    max_rebuilds_per_step: int = _f(3, 'iSAM2 rebuilds after exceptions per update', 1)
+    max_rebuilds_per_step: int = _f(3, 'iSAM2 rebuilds after exceptions per update', 1,
+                                    read_only=True)
     seed: int = _f(0, 'RANSAC seed (deterministic runs)')
