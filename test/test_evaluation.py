@@ -11,7 +11,8 @@ import pytest
 
 from cvdsfm_ros.cli import main
 from cvdsfm_ros.core.dataset_io import write_frames_csv
-from cvdsfm_ros.core.evaluation import evaluate, sigma_fraction_expected, umeyama, wrap_angle_rad
+from cvdsfm_ros.core.evaluation import (evaluate, render_markdown, sigma_fraction_expected,
+                                        umeyama, wrap_angle_rad)
 from cvdsfm_ros.core.geodesy import Datum
 from cvdsfm_ros.core.poses_io import (PoseEstimate, PosesError, pose_typestore, quat_to_rot,
                                       read_colmap, read_estimates, read_mcap, rot_to_quat,
@@ -152,6 +153,40 @@ def test_sigma_coverage_of_gaussian_errors():
     for e in est:
         e.cov_xyz = e.cov_xyz / 9.0
     assert evaluate(est, ds).to_dict()['sigma_coverage']['fraction']['1'] < 0.1
+
+
+def test_yaw_sigma_coverage_of_gaussian_yaw_errors():
+    """Yaw errors drawn from the published yaw variance: ~68/95/99.7 % within 1/2/3 sigma."""
+    n = 3000
+    rng = np.random.default_rng(12)
+    frames, est = [], []
+
+    def rz(a: float) -> np.ndarray:
+        return np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                         [0.0, 0.0, 1.0]])
+
+    level = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # axis along x
+    for i in range(n):
+        T = np.eye(4)  # noqa: N806
+        T[:3, :3] = rz(rng.uniform(-math.pi, math.pi)) @ level
+        T[:3, 3] = [i * 0.1, 0.0, 0.0]
+        frames.append(Frame(f'g{i}.png', GROUND, 'g', i + 1, gt_enu_m=T[:3, 3].copy(),
+                            T_map_cam=T))
+        sigma = rng.uniform(0.005, 0.1)
+        R = rz(rng.normal(0.0, sigma)) @ T[:3, :3]  # noqa: N806
+        est.append(PoseEstimate(f'g{i}.png', '', '', -1, T[:3, 3].copy(), R_map_cam=R,
+                                var_yaw_rad2=sigma ** 2))
+    ds = Dataset('gauss', Path('/x'), Datum(0.0, 0.0), frames)
+    d = evaluate(est, ds).to_dict()
+    sc = d['yaw_sigma_coverage']
+    assert sc['n'] == n
+    for k, expected in ((1, 0.683), (2, 0.954), (3, 0.997)):
+        assert sc['expected'][str(k)] == pytest.approx(expected, abs=1e-3)
+        assert sc['fraction'][str(k)] == pytest.approx(expected, abs=0.03)
+    assert 'yaw in 1/2/3 sigma' in render_markdown(d)
+    for e in est:  # over-confident yaw sigmas (3x too small) are caught
+        e.var_yaw_rad2 /= 9.0
+    assert evaluate(est, ds).to_dict()['yaw_sigma_coverage']['fraction']['1'] < 0.35
 
 
 def test_edge_cases_do_not_crash(caplog):

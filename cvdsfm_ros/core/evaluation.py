@@ -101,6 +101,11 @@ def sigma_fraction_expected(k: float) -> float:
     return 1.0 - math.exp(-0.5 * k * k)
 
 
+def sigma_fraction_expected_1d(k: float) -> float:
+    """Probability that a 1-D Gaussian sample lies within k sigma (68.3 / 95.4 / 99.7 %)."""
+    return math.erf(k / math.sqrt(2.0))
+
+
 @dataclass
 class ImageResult:
     """Errors of one estimated image."""
@@ -116,6 +121,7 @@ class ImageResult:
     vertical_error_m: float = 0.0
     yaw_error_deg: Optional[float] = None
     mahalanobis_h: Optional[float] = None
+    yaw_sigmas: Optional[float] = None  # |yaw error| / published yaw sigma
 
 
 # ---------------------------------------------------------------------------------------------
@@ -203,20 +209,22 @@ class EvalReport:
             'absolute_vertical_m': _pick(_stats([r.vertical_error_m for r in images], pct)),
             'yaw_error_deg': _pick(_stats([r.yaw_error_deg for r in images], pct)),
             'sigma_coverage': self._sigma([r.mahalanobis_h for r in images]),
+            'yaw_sigma_coverage': self._sigma([r.yaw_sigmas for r in images],
+                                              sigma_fraction_expected_1d),
         }
         if n_input is not None:
             out['input'] = n_input
             out['coverage'] = len(images) / n_input if n_input else None
         return out
 
-    def _sigma(self, dists: Iterable[Optional[float]]) -> dict:
+    def _sigma(self, dists: Iterable[Optional[float]], expected=sigma_fraction_expected) -> dict:
         d = np.asarray([x for x in dists if x is not None], float)
         levels = self.config.sigma_levels
         return {
             'n': int(d.size),
             'fraction': {f'{k:g}': (float(np.mean(d <= k)) if d.size else None)
                          for k in levels},
-            'expected': {f'{k:g}': sigma_fraction_expected(k) for k in levels},
+            'expected': {f'{k:g}': expected(k) for k in levels},
         }
 
     def to_dict(self, include_images: bool = False) -> dict:
@@ -241,6 +249,7 @@ class EvalReport:
             'absolute_vertical_m': total['absolute_vertical_m'],
             'yaw_error_deg': total['yaw_error_deg'],
             'sigma_coverage': total['sigma_coverage'],
+            'yaw_sigma_coverage': total['yaw_sigma_coverage'],
             'reprojection_px': self.reprojection_px,
             'alignment': None if a is None else {
                 'scale': a.scale, 'R': a.R.tolist(), 't_m': a.t.tolist()},
@@ -255,7 +264,8 @@ class EvalReport:
                 'aligned_m': None if r.aligned_m is None else r.aligned_m.tolist(),
                 'aligned_error_m': r.aligned_error_m, 'horizontal_error_m': r.horizontal_error_m,
                 'vertical_error_m': r.vertical_error_m, 'yaw_error_deg': r.yaw_error_deg,
-                'mahalanobis_h': r.mahalanobis_h} for r in self.images]
+                'mahalanobis_h': r.mahalanobis_h, 'yaw_sigmas': r.yaw_sigmas}
+                for r in self.images]
         return _clean(out)
 
     def to_json(self, include_images: bool = False, indent: Optional[int] = 2) -> str:
@@ -329,17 +339,21 @@ def evaluate(estimates: Sequence[PoseEstimate], dataset: Dataset,
     for i, name in enumerate(order):
         f, est = matched[name]
         d = est_p[i] - gt[i]
-        yaw = None
+        yaw = yaw_sigmas = None
         if est.R_map_cam is not None and f.T_map_cam is not None:
             dy = wrap_angle_rad(yaw_of_rotation(np.asarray(est.R_map_cam)) -
                                 yaw_of_rotation(np.asarray(f.T_map_cam)[:3, :3]))
             yaw = abs(math.degrees(dy))
+            var = est.var_yaw_rad2
+            if var is not None and np.isfinite(var) and var > 0:
+                yaw_sigmas = abs(dy) / math.sqrt(var)
         images.append(ImageResult(
             name=name, kind=f.kind, mode=est.mode or 'registered', gt_m=gt[i], est_m=est_p[i],
             aligned_m=None if aligned is None else aligned[i],
             aligned_error_m=None if aligned is None else float(np.linalg.norm(aligned[i] - gt[i])),
             horizontal_error_m=float(np.hypot(d[0], d[1])), vertical_error_m=float(abs(d[2])),
-            yaw_error_deg=yaw, mahalanobis_h=_mahalanobis_h(d[:2], est.cov_xyz)))
+            yaw_error_deg=yaw, mahalanobis_h=_mahalanobis_h(d[:2], est.cov_xyz),
+            yaw_sigmas=yaw_sigmas))
     counts = {k: sum(f.kind == k for f in truth) for k in (AERIAL, GROUND)}
     if reprojection_px is not None and not np.isfinite(reprojection_px):
         reprojection_px = None
@@ -360,13 +374,18 @@ def _pct(v: Optional[float]) -> str:
 def _row(label: str, b: dict) -> str:
     a, h, z, y = (b['aligned_error_m'], b['absolute_horizontal_m'], b['absolute_vertical_m'],
                   b['yaw_error_deg'])
-    sig = b['sigma_coverage']
-    fr = sig['fraction'].values()
-    sig_txt = '-' if not sig['n'] else ' / '.join(f'{100 * v:.0f}' for v in fr)
+    sig_txt, yaw_txt = (_shares(b[k]) for k in ('sigma_coverage', 'yaw_sigma_coverage'))
     return (f"| {label} | {b.get('input', '-')} | {b['estimated']} | {b['registered']} | "
             f"{_pct(b.get('coverage'))} | {_f(a['min'])} / {_f(a['mean'])} / {_f(a['max'])} | "
             f"{_f(a['rmse'])} | {_f(h['median'])} / {_f(h['p95'])} | "
-            f"{_f(z['median'])} / {_f(z['p95'])} | {_f(y['median'], 1)} | {sig_txt} |")
+            f"{_f(z['median'])} / {_f(z['p95'])} | {_f(y['median'], 1)} | {sig_txt} | "
+            f"{yaw_txt} |")
+
+
+def _shares(sig: dict) -> str:
+    if not sig['n']:
+        return '-'
+    return ' / '.join(f'{100 * v:.0f}' for v in sig['fraction'].values())
 
 
 def render_markdown(d: dict) -> str:
@@ -374,8 +393,8 @@ def render_markdown(d: dict) -> str:
     head = ('| subset | input | estimated | registered | coverage | '
             'aligned error min / mean / max (m) | aligned RMSE (m) | '
             'abs. horizontal median / p95 (m) | abs. vertical median / p95 (m) | '
-            'yaw median (deg) | in 1/2/3 sigma (%) |')
-    rule = '|' + '---|' * 11
+            'yaw median (deg) | in 1/2/3 sigma (%) | yaw in 1/2/3 sigma (%) |')
+    rule = '|' + '---|' * 12
     lines = [f"### {d['dataset']}", '', head, rule]
     for kind in (AERIAL, GROUND):
         b = d['per_kind'][kind]
@@ -387,10 +406,12 @@ def render_markdown(d: dict) -> str:
         lines += ['', head.replace('| subset |', '| mode |'), rule]
         lines += [_row(m, b) for m, b in d['per_mode'].items()]
     exp = ' / '.join(f'{100 * v:.1f}' for v in d['sigma_coverage']['expected'].values())
+    exp1 = ' / '.join(f'{100 * v:.1f}' for v in d['yaw_sigma_coverage']['expected'].values())
     a = d['alignment']
     lines += ['', f"mean reprojection error: {_f(d['reprojection_px'], 3)} px; "
               f"Sim(3) scale: {_f(a and a['scale'], 4)}; "
-              f'sigma coverage expected for a calibrated 2-D Gaussian: {exp} %']
+              f'sigma coverage expected for a calibrated 2-D Gaussian: {exp} % '
+              f'(yaw, 1-D: {exp1} %)']
     if d['ignored']:
         lines.append(f"ignored estimates (no matching image): {len(d['ignored'])}")
     return '\n'.join(lines) + '\n'
