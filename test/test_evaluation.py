@@ -189,6 +189,17 @@ def test_yaw_sigma_coverage_of_gaussian_yaw_errors():
     assert evaluate(est, ds).to_dict()['yaw_sigma_coverage']['fraction']['1'] < 0.35
 
 
+def test_repeated_estimates_log_one_line(caplog):
+    """A recording that republishes each image's refinements: the last counts, one log line."""
+    ds = make_dataset()
+    est = truth_estimates(ds)
+    with caplog.at_level('INFO', logger='cvdsfm_ros'):
+        d = evaluate(est * 5, ds).to_dict()
+    assert d['estimated'] == len(est)
+    lines = [r for r in caplog.records if 'more than once' in r.getMessage()]
+    assert len(lines) == 1 and f'{len(est)} image(s)' in lines[0].getMessage()
+
+
 def test_edge_cases_do_not_crash(caplog):
     """<3 estimates, NaNs and unknown names give nulls and warnings, not exceptions."""
     ds = make_dataset()

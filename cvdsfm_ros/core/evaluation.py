@@ -309,6 +309,7 @@ def evaluate(estimates: Sequence[PoseEstimate], dataset: Dataset,
     index = _index(dataset)
     matched: Dict[str, Tuple[Frame, PoseEstimate]] = {}
     ignored: List[str] = []
+    repeated: Dict[str, int] = {}
     for est in estimates:
         label = est.name or f'{est.vehicle}@{est.stamp_ns}'
         pos = np.asarray(est.position_m, float).reshape(-1)
@@ -321,8 +322,12 @@ def evaluate(estimates: Sequence[PoseEstimate], dataset: Dataset,
             ignored.append(label)
             continue
         if f.name in matched:
-            logger.warning('image %s estimated more than once; the last estimate counts', f.name)
+            repeated[f.name] = repeated.get(f.name, 0) + 1
         matched[f.name] = (f, est)
+    if repeated:  # one line: a recorded pose topic repeats every refinement of an image
+        logger.info('%d image(s) estimated more than once (%d repeats, e.g. %s); the last '
+                    'estimate of each counts', len(repeated), sum(repeated.values()),
+                    next(iter(repeated)))
     if ignored:
         logger.warning('%d estimate(s) match no image of %s with ground truth and are ignored '
                        '(e.g. %s)', len(ignored), dataset.name, ignored[0])
