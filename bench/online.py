@@ -594,6 +594,14 @@ def row(preset: str, rate: float, frames: Frames, off: dict, on: Online) -> Tupl
     return line, targets
 
 
+def shares(report: Optional[dict], kind: str, key: str) -> str:
+    """Return 'a/b/c' percent of a kind's images within 1/2/3 sigma ('-' when unknown)."""
+    fr = get(report, 'per_kind', kind, key, 'fraction')
+    if not fr or any(v is None for v in fr.values()):
+        return '-'
+    return '/'.join(f'{100 * v:.0f}' for v in fr.values())
+
+
 def details(frames: Frames, off: dict, on: Online) -> List[str]:
     """Return the lines under a table: per kind, counts, what never got a pose."""
     s = on.seen
@@ -606,7 +614,12 @@ def details(frames: Frames, off: dict, on: Online) -> List[str]:
                    f'{num(get(on.report, "per_kind", kind, "aligned_error_m", "mean"))} / '
                    f'{num(get(off, "per_kind", kind, "aligned_error_m", "mean"))} m; latency to '
                    f'first pose {pct_text(latencies(frames, s, s.pose_t, kind))} s, to '
-                   f'registration {pct_text(latencies(frames, s, s.reg_t, kind))} s')
+                   f'registration {pct_text(latencies(frames, s, s.reg_t, kind))} s; within '
+                   f'1/2/3 published sigma, position {shares(on.report, kind, "sigma_coverage")}'
+                   f' / {shares(off, kind, "sigma_coverage")} %, yaw '
+                   f'{shares(on.report, kind, "yaw_sigma_coverage")} / '
+                   f'{shares(off, kind, "yaw_sigma_coverage")} % (Gaussian: 39/86/99, '
+                   f'yaw 68/95/99.7)')
     first = latencies(frames, s, s.pose_t)
     out.append(f'stages, p50 / p95 s after the image arrived here: ImageFeatures '
                f'{pct_text(latencies(frames, s, s.features_t))}, CrossViewPrior '
