@@ -113,7 +113,7 @@ class TileServerConfig:
     """Parameters of the tile_server node."""
 
     raster_path: str = _f('', 'georeferenced satellite raster (GeoTIFF), any CRS',
-                          read_only=True)  # the others apply to the next request
+                          read_only=True)
     tile_width_px: int = _f(512, 'width of served tiles', min=16, max=8192)
     tile_height_px: int = _f(512, 'height of served tiles', min=16, max=8192)
     meters_per_pixel: float = _f(0.0, 'ground sampling of served tiles (0: the raster own)',

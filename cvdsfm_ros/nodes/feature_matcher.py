@@ -71,6 +71,7 @@ class FeatureMatcher(Node):
         self.status_pub = self.create_publisher(FrontendStatus, self.cfg.status_topic,
                                                 RELIABLE_QOS)
         self.pipeline = None
+        self.front = None  # the front end, when its pipeline loads
         self.feature_cfg = None
         self.lock = threading.Lock()
         self.seen = _SeenImages(self.cfg.max_kept_images)
@@ -102,9 +103,8 @@ class FeatureMatcher(Node):
     def _set_pairs(self, cfg: Any) -> None:
         """Apply pairs.* set at runtime: pair selection and matching of the next images."""
         self.pair_cfg = cfg
-        front = getattr(self, 'front', None)
-        if front is not None:
-            front.cfg = cfg
+        if self.front is not None:
+            self.front.cfg = cfg
         self.get_logger().info('pair parameters changed at runtime')
 
     def _subscribe(self) -> None:

@@ -90,9 +90,7 @@ def try_initialize(s: MapState, res: StepResult) -> bool:
 
 def seed_agrees(s: MapState, img: ImageRecord, T: np.ndarray) -> bool:  # noqa: N803
     """Whether the second pose of an initial pair agrees with that image's own prior."""
-    p = img.prior
-    e, _ = pr.xy_yaw_error(T, p.x_m, p.y_m, p.yaw_rad)
-    d2 = float(e @ np.linalg.solve(p.covariance, e))
+    d2 = pf.gate_d2(s, img, T)
     if d2 <= s.cfg.max_prior_mahalanobis_sq:
         return True
     LOG.info('initial pair with %s: pose disagrees with its prior (d^2 = %.1f)',
