@@ -371,6 +371,29 @@ class Online:
     exit_codes: Dict[str, Optional[int]]
     seconds: float
     settled: str
+    cpu_s: Dict[str, float] = field(default_factory=dict)
+
+
+def cpu_seconds(pid: int) -> float:
+    """Return the CPU seconds (user + system) of a process and its live descendants so far."""
+    tick = os.sysconf('SC_CLK_TCK')
+    parent: Dict[int, int] = {}
+    used: Dict[int, float] = {}
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        fields = text[text.rindex(')') + 2:].split()
+        me = int(stat.parent.name)
+        parent[me] = int(fields[1])
+        used[me] = (int(fields[11]) + int(fields[12])) / tick
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += used.get(p, 0.0)
+        todo.extend(c for c, pp in parent.items() if pp == p)
+    return total
 
 
 def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
@@ -441,6 +464,8 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
         stop(player, 10.0)
         stop(recorder, 20.0)
         seen = monitor.snapshot()
+        cpu = {p.name: cpu_seconds(p.popen.pid) for p in launcher.procs
+               if p.popen.poll() is None}
         launcher.stop()
         for f in (node_log, player_log, record_log):
             f.close()
@@ -450,7 +475,7 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
     log(f'{label}: done in {seconds:.0f} s ({settled}); exit codes '
         + ', '.join(f'{n} {c}' for n, c in codes.items()))
     write_latency(run_dir / 'latency.csv', frames, seen)
-    return Online(seen, report, modes, n_rec, codes, seconds, settled)
+    return Online(seen, report, modes, n_rec, codes, seconds, settled, cpu)
 
 
 def evaluate_recording(recording: Path, world: Path,
@@ -640,6 +665,9 @@ def details(frames: Frames, off: dict, on: Online) -> List[str]:
                f'{num(f.get("median_frame_s"), 3)} s/frame; {on.settled}; run {on.seconds:.0f} s')
     never = [i for i in frames.ids if i not in s.pose_t and i not in on.final_modes]
     unseen = [i for i in frames.ids if i not in s.image_t]
+    out.append('CPU seconds per node over the run (2 cores: the replay offers 2 x its span): '
+               + ', '.join(f'{n} {c:.0f}' for n, c in on.cpu_s.items()) +
+               f' (per image: {sum(on.cpu_s.values()) / max(1, len(frames.ids)):.2f} s)')
     out.append(f'never localized online: {", ".join(never) or "none"}; images this script did '
                f'not see (left out of the latencies): {", ".join(unseen) or "none"}')
     run = off.get('run', {})

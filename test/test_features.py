@@ -321,3 +321,40 @@ def test_presets_and_cli(real_images, tmp_path, capsys):
     assert plot.stat().st_size > 10000
     rc = main(['match', str(a), str(tmp_path / 'missing.png'), '--features', 'sift+nn'])
     assert rc == 2 and 'missing.png' in capsys.readouterr().err
+
+
+def test_nn_matcher_equals_brute_force_mutual_ratio():
+    """The GEMM matcher gives exactly OpenCV's brute-force mutual NN with Lowe's ratio."""
+    rng = np.random.default_rng(3)
+    da = rng.normal(size=(400, 128)).astype(np.float32)
+    db = np.vstack([da[:250] + rng.normal(scale=0.2, size=(250, 128)),
+                    rng.normal(size=(200, 128))]).astype(np.float32)
+    fa = Features(np.zeros((400, 2), np.float32), np.ones(400, np.float32), da, (64, 64),
+                  'sift+nn')
+    fb = Features(np.zeros((450, 2), np.float32), np.ones(450, np.float32), db, (64, 64),
+                  'sift+nn')
+    got = get_pipeline('sift+nn', FeatureConfig(sift_ratio=0.8), cached=False).match(fa, fb)
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(db, da)}
+    want = {(p.queryIdx, p.trainIdx) for p, q in bf.knnMatch(da, db, k=2)
+            if p.distance < 0.8 * q.distance and back[p.trainIdx] == p.queryIdx}
+    assert len(want) > 200
+    assert set(map(tuple, got.indices.tolist())) == want
+    assert np.all((got.scores > 0) & (got.scores <= 1))
+
+
+def test_essential_prefilter_keeps_the_inliers_and_rejects_noise():
+    """The F/H gate changes no inlier set of a real pair and turns noise away."""
+    rng = np.random.default_rng(2)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-5, 5, (120, 2)), rng.uniform(8, 15, 120)]
+    xa, xb = X @ K.T, (X - [1.0, 0.1, 0.0]) @ K.T
+    pa, pb = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
+    pb[80:] = rng.uniform(0, 640, (40, 2))
+    idx = np.c_[np.arange(120), np.arange(120)]
+    on = verify_matches(pa, pb, idx, K, K, prefilter=True)
+    off = verify_matches(pa, pb, idx, K, K, prefilter=False)
+    assert on.num_inliers >= 78 and np.array_equal(on.inliers, off.inliers)
+    noise = verify_matches(rng.uniform(0, 640, (40, 2)), rng.uniform(0, 480, (40, 2)),
+                           idx[:40], K, K, min_inliers=15, prefilter=True)
+    assert noise.geometry_type == 'none' and noise.candidate_inliers < 15

@@ -236,6 +236,12 @@ class MapperNodeConfig:
                              min=0.0, max=600.0)
     fix_max_age_s: float = _f(0.6, 'a fix this close in time to an image is its GPS',
                               min=0.0, max=60.0)
+    step_gather_s: float = _f(0.03, 'after the first input of a burst (an image\'s features '
+                              'and its matches), wait this long for the rest before a step',
+                              min=0.0, max=5.0, read_only=True)
+    step_period_s: float = _f(0.2, 'longest wait between two steps when no input arrives '
+                              '(deferred updates, refinements)', min=0.01, max=60.0,
+                              read_only=True)
 
 
 @dataclass(frozen=True)

@@ -143,10 +143,12 @@ class FeatureMatcher(Node):
         fi = self.front.image(iid, vehicle, self.kinds.get(vehicle, 'ground'), image, K,
                               None if fix is None else fix.enu_m,
                               None if heading is None else heading.yaw_rad)
-        self.features_pub.publish(self._features_msg(msg.header, fi))
         with self.lock:
             earlier = self.seen.snapshot()
-        for pm in self.front.match(fi, earlier):
+        matched = self.front.match(fi, earlier)
+        # the features and their matches go out together: the mapper steps once for both
+        self.features_pub.publish(self._features_msg(msg.header, fi))
+        for pm in matched:
             self.matches_pub.publish(self._matches_msg(msg.header, pm.other, iid, pm.matches,
                                                        pm.verification))
         with self.lock:

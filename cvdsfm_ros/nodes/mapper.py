@@ -11,10 +11,11 @@ latched PointCloud2 of the landmarks, a MapperStatus and /diagnostics.
 
 from __future__ import annotations
 
+import collections
 import os
 import threading
 import time
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
 
 import numpy as np
 from rclpy.node import Node
@@ -76,7 +77,13 @@ class MapperNode(Node):
         except ImportError:
             self.get_logger().warn('tf2_msgs is not installed: no TF output (poses, paths and '
                                    'fixes are still published)')
+        # The mapper is touched by the step thread only, under this lock: the callbacks queue
+        # what they received (self._inbox) and the step thread takes it in before each step.
         self.lock = threading.Lock()
+        self._inbox: Deque[Callable[[], None]] = collections.deque()
+        self._wake = threading.Event()
+        self._status: Dict[str, Any] = {}  # the mapper's status after the newest step
+        self._save_due = False
         self.stamps: Dict[str, int] = {}
         self.vehicle_of: Dict[str, str] = {}
         self.nav_gate = NavGate()
@@ -140,16 +147,32 @@ class MapperNode(Node):
             self._republish_deadline = time.monotonic() + self.cfg.republish_wait_s
             self._republish_timer = self.create_timer(0.2, self._republish_loaded)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
-            self.create_timer(self.cfg.save_period_s, self.save)
+            self.create_timer(self.cfg.save_period_s, self._request_save)
+        self._refresh_status()
         self._step_thread.start()
         self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, datum '
                                f'{self.datum.lat_deg:.6f}, {self.datum.lon_deg:.6f}')
 
     # --- inputs ---------------------------------------------------------------------------
+    def _post(self, apply: Callable[[], None]) -> None:
+        """Queue an input for the step thread and wake it (callbacks never take the lock)."""
+        self._inbox.append(apply)
+        self._wake.set()
+
+    def _take_inputs(self) -> None:
+        """Apply the queued inputs to the mapper (step thread, under the lock)."""
+        while self._inbox:
+            apply = self._inbox.popleft()
+            try:
+                apply()
+            except Exception as e:  # noqa: BLE001 - one bad input must not stop the others
+                self.errors.record(e, 'taking in an input')
+
     def _on_features(self, msg: Any) -> None:
         if self.mapper is None:
             return
         from cvdsfm_ros.core.mapping import ImageObservation
+        arrived_s = time.monotonic()
         vehicle = msg.vehicle
         try:
             kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2).astype(float)
@@ -166,29 +189,34 @@ class MapperNode(Node):
                     keypoints=kp, pitch_down_deg=self.vehicles.pitch_down_deg(vehicle))
         except (ValueError, TypeError) as e:
             problem = ('malformed', str(e))
-        if problem is None and msg.image_id in self.stamps:
-            problem = ('repeated image', 'the image is in the map already')
         if problem is not None:
             self.rejects.refuse('features', f'features of {msg.image_id}', problem)
             return
-        with self.lock:
-            self.stamps[msg.image_id] = obs.stamp_ns
-            self.vehicle_of[msg.image_id] = vehicle
-            self.latency.arrived(msg.image_id, obs.stamp_ns, time.monotonic())
-            self.mapper.add_image(obs)
-            self.dirty = True
-            fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
-            if fix is not None:
-                self.image_fix[msg.image_id] = fix
-            if self.cfg.use_gps and msg.image_id not in self.have_prior:
-                gps, sigma = self._gps_of(vehicle, obs.stamp_ns)
-                h = self.headings.nearest(vehicle, obs.stamp_ns)
-                prior = gps_prior_observation(msg.image_id, gps, sigma,
-                                              None if h is None else h.yaw_rad,
-                                              None if h is None else h.sigma_rad)
-                if prior is not None:
-                    self.gps_fallback[msg.image_id] = (time.monotonic() +
-                                                       self.cfg.prior_wait_s, prior)
+        fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
+        gps = None
+        if self.cfg.use_gps:
+            position, sigma = self._gps_of(vehicle, obs.stamp_ns)
+            h = self.headings.nearest(vehicle, obs.stamp_ns)
+            gps = gps_prior_observation(msg.image_id, position, sigma,
+                                        None if h is None else h.yaw_rad,
+                                        None if h is None else h.sigma_rad)
+        self._post(lambda: self._add_image(obs, fix, gps, arrived_s))
+
+    def _add_image(self, obs: Any, fix: Any, gps: Any, arrived_s: float) -> None:
+        iid = obs.image_id
+        if iid in self.stamps:
+            self.rejects.refuse('features', f'features of {iid}',
+                                ('repeated image', 'the image is in the map already'))
+            return
+        self.stamps[iid] = obs.stamp_ns
+        self.vehicle_of[iid] = obs.vehicle
+        self.latency.arrived(iid, obs.stamp_ns, arrived_s)
+        self.mapper.add_image(obs)
+        self.dirty = True
+        if fix is not None:
+            self.image_fix[iid] = fix
+        if gps is not None and iid not in self.have_prior:
+            self.gps_fallback[iid] = (arrived_s + self.cfg.prior_wait_s, gps)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -209,15 +237,16 @@ class MapperNode(Node):
                                 f'matches {msg.image_id_a}-{msg.image_id_b}: index and inlier '
                                 'arrays differ in length')
             return
-        with self.lock:
-            try:
-                self.mapper.add_matches(msg.image_id_a, msg.image_id_b,
-                                        np.stack([a, b], 1).astype(np.int64), inl)
-            except (KeyError, ValueError, IndexError) as e:
-                self.rejects.reject('matches: inconsistent', f'matches {msg.image_id_a}-'
-                                    f'{msg.image_id_b}: {e}')
-                return
-            self.dirty = True
+        pairs = np.stack([a, b], 1).astype(np.int64)
+        self._post(lambda: self._add_matches(msg.image_id_a, msg.image_id_b, pairs, inl))
+
+    def _add_matches(self, id_a: str, id_b: str, pairs: np.ndarray, inl: np.ndarray) -> None:
+        try:
+            self.mapper.add_matches(id_a, id_b, pairs, inl)
+        except (KeyError, ValueError, IndexError) as e:
+            self.rejects.reject('matches: inconsistent', f'matches {id_a}-{id_b}: {e}')
+            return
+        self.dirty = True
 
     def _on_prior(self, msg: Any) -> None:
         if self.mapper is None or not msg.valid:
@@ -235,11 +264,13 @@ class MapperNode(Node):
                                  confidence=float(msg.confidence))
         if self.cfg.use_gps:
             attach_gps(prior, *self._gps_of(msg.vehicle, stamp_to_ns(msg.header.stamp)))
-        with self.lock:
-            self.have_prior.add(msg.image_id)
-            self.gps_fallback.pop(msg.image_id, None)
-            self.mapper.add_prior(prior)
-            self.dirty = True
+        self._post(lambda: self._add_prior(prior))
+
+    def _add_prior(self, prior: Any) -> None:
+        self.have_prior.add(prior.image_id)
+        self.gps_fallback.pop(prior.image_id, None)
+        self.mapper.add_prior(prior)
+        self.dirty = True
 
     # --- optimization and outputs ---------------------------------------------------------
     def _set_mapping(self, cfg: Any) -> None:
@@ -255,36 +286,70 @@ class MapperNode(Node):
             mapper.state.cfg = cfg
         self.get_logger().info('mapping parameters changed at runtime')
 
-    def _step_loop(self, period_s: float = 0.2) -> None:
-        """Run :meth:`_step` every ``period_s`` until the node closes."""
-        while not self._stop_steps.wait(period_s):
+    def _step_loop(self) -> None:
+        """Take the inputs in and step when they come (a burst at a time), else periodically.
+
+        Saves run here too, between two steps: a save requested while a global update runs
+        waits for it without blocking the executor.
+        """
+        while not self._stop_steps.is_set():
+            if self._wake.wait(self.cfg.step_period_s) and self.cfg.step_gather_s > 0:
+                self._stop_steps.wait(self.cfg.step_gather_s)  # the rest of the burst
+            self._wake.clear()
+            if self._stop_steps.is_set():
+                break
             try:
                 self._step()
             except Exception as e:  # noqa: BLE001 - the step thread must not die
                 self.errors.record(e, 'mapper step loop')
+            if self._save_due:
+                self._save_due = False
+                self.save()
+
+    def _request_save(self) -> None:
+        """Ask the step thread for a save (the timer never waits for a step)."""
+        self._save_due = True
+        self._wake.set()
+
+    def _refresh_status(self) -> None:
+        """Keep the mapper's status for the timers (call with the lock or before any step)."""
+        if self.mapper is None:
+            return
+        try:
+            st = dict(self.mapper.status())
+        except Exception as e:  # noqa: BLE001 - the node never dies on data
+            st = {'state': 'degraded', 'message': f'status unavailable: {e}'}
+        st['gps_fallbacks_waiting'] = len(self.gps_fallback)
+        st['inputs_queued'] = len(self._inbox)
+        self._status = st
 
     def _step(self) -> None:
         if self.mapper is None:
             return
         now = time.monotonic()
         with self.lock:
+            self._take_inputs()
             for iid, (deadline, prior) in list(self.gps_fallback.items()):
                 if now >= deadline:
                     del self.gps_fallback[iid]
                     self.mapper.add_prior(prior)
                     self.dirty = True
-        if not self.dirty:
-            with self.lock:  # idle: flush deferred updates, relinearize held variables
-                if not self.mapper.has_idle_work():
-                    return
-        with self.lock:
+            if not self.dirty and not self.mapper.has_idle_work():
+                return  # idle, nothing deferred to flush or relinearize
             self.dirty = False
             try:
-                changed = self.mapper.step().changed
-                poses = self.mapper.poses()
+                res = self.mapper.step()
+                changed = res.changed
+                poses = self.mapper.poses(with_covariance=False)
+                poses.update(changed)
+                held = {i: self.mapper.pose(i) for i in self.nav_gate.held()
+                        if i in poses and i not in changed}
+                poses.update({i: p for i, p in held.items() if p is not None})
             except Exception as e:  # noqa: BLE001 - the node never dies on data
                 self.errors.record(e, 'mapper step')
                 return
+            finally:
+                self._refresh_status()
         try:
             self._publish_poses(poses, changed)
         except Exception as e:  # noqa: BLE001 - the node never dies on data
@@ -307,7 +372,7 @@ class MapperNode(Node):
         See :mod:`cvdsfm_ros.nodes.nav_output` for the contract of each topic.
         """
         from cvdsfm_ros.msg import CameraPose
-        ids = [i for i in (list(changed) if changed else list(poses))
+        ids = [i for i in (list(poses) if changed is None else list(changed))
                if poses.get(i) is not None and i in self.stamps]
         now_s, ros_now_ns = time.monotonic(), self.get_clock().now().nanoseconds
         for iid in ids:
@@ -431,11 +496,7 @@ class MapperNode(Node):
             s.state, s.message = 'not_built', 'mapping core not installed'
             s.mean_reprojection_error_px = float('nan')
         else:
-            try:
-                with self.lock:
-                    st = dict(self.mapper.status())
-            except Exception as e:  # noqa: BLE001 - the node never dies on data
-                st = {'state': 'degraded', 'message': f'status unavailable: {e}'}
+            st = self._status  # as of the newest step: never waits for one
             s.images_received = int(st.get('received', 0))
             s.images_registered = int(st.get('registered', 0))
             s.images_prior_only = int(st.get('prior_only', 0))
@@ -457,14 +518,12 @@ class MapperNode(Node):
     def _health(self) -> List[Report]:
         if self.mapper is None:
             return [('mapping', {}, {}, 'mapping core unavailable')]
-        with self.lock:
-            st = dict(self.mapper.status())
-            waiting_priors = len(self.gps_fallback)
+        st = self._status  # as of the newest step: never waits for one
         values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'localized',
-                                         'waiting',
-                                         'landmarks', 'pieces', 'global_updates', 'state')}
+                                         'waiting', 'landmarks', 'pieces', 'global_updates',
+                                         'state', 'gps_fallbacks_waiting')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
-                      gps_fallbacks_waiting=waiting_priors, nav_late=self.nav_gate.late,
+                      inputs_queued=len(self._inbox), nav_late=self.nav_gate.late,
                       nav_covariance_inflated=self.nav_inflated,
                       nav_without_odometry=self.nav_no_odom,
                       rejected_by_reason=self.rejects.snapshot(),
@@ -501,9 +560,13 @@ class MapperNode(Node):
                                f'{time.monotonic() - t0:.2f} s)')
 
     def close(self) -> None:
-        """Stop the mapping steps (the one running finishes), then save if configured."""
+        """Stop the mapping steps (the one running finishes), take the inputs, then save."""
         self._stop_steps.set()
+        self._wake.set()
         self._step_thread.join(60.0)
+        if self.mapper is not None:
+            with self.lock:
+                self._take_inputs()
         self.save()
 
     def _node_state(self) -> Dict[str, Any]:

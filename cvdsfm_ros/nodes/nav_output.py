@@ -67,6 +67,10 @@ class NavGate:
             out.append((ns, iid, vehicle))
         return out
 
+    def held(self) -> List[str]:
+        """Return the images held back now (they are considered again at each take)."""
+        return list(self.holding)
+
     def mark_published(self, items: List[Tuple[int, str, str]]) -> None:
         """Treat these images as published (a map loaded from disk: resume after them)."""
         for ns, iid, vehicle in items:

@@ -20,7 +20,6 @@ from cvdsfm_ros.core.features import ground_plane as gp
 from cvdsfm_ros.core.features.config import FeatureConfig, PairConfig
 from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
 from cvdsfm_ros.core.features.types import Features, Matches
-from cvdsfm_ros.core.features.verify import verify_matches
 
 
 @dataclass(frozen=True)
@@ -133,7 +132,7 @@ class FrontEnd:
             m, kp_a, kp_b = self._match_pair(other, new)
             if len(m.indices) == 0:
                 continue
-            v = verify_matches(kp_a, kp_b, m, K_a=other.K, K_b=new.K)
+            v = self.pipeline.verify_points(kp_a, kp_b, m, K_a=other.K, K_b=new.K)
             if v.num_inliers > 0:
                 out.append(PairMatches(other.image_id, m, v))
         return out

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from cvdsfm_ros.core.adapters import kornia_adapter as KA
@@ -30,29 +29,33 @@ class MutualNNRatioMatcher(Matcher):
     name = 'nn'
 
     def __call__(self, a: Features, b: Features) -> Matches:
-        """Return mutual NN matches with ratio < ``sift_ratio``; score = 1 - ratio."""
+        """Return mutual NN matches with ratio < ``sift_ratio``; score = 1 - ratio.
+
+        One matrix of squared distances (a GEMM) serves both directions: the two nearest
+        neighbours a -> b by row, the nearest b -> a by column.
+        """
         if len(a) < 2 or len(b) < 2:
             return empty_matches()
-        bf = cv2.BFMatcher(cv2.NORM_L2)
         da = np.ascontiguousarray(a.descriptors, np.float32)
         db = np.ascontiguousarray(b.descriptors, np.float32)
-        knn = bf.knnMatch(da, db, k=2)
-        back = bf.match(db, da)
-        best_ba = np.full(len(b), -1, np.int64)
-        for m in back:
-            best_ba[m.queryIdx] = m.trainIdx
-        rows, scores = [], []
-        for pair in knn:
-            if len(pair) < 2:
-                continue
-            m1, m2 = pair
-            ratio = m1.distance / max(m2.distance, 1e-12)
-            if ratio < self.config.sift_ratio and best_ba[m1.trainIdx] == m1.queryIdx:
-                rows.append((m1.queryIdx, m1.trainIdx))
-                scores.append(1.0 - ratio)
-        if not rows:
+        d2 = da @ db.T
+        d2 *= -2.0
+        d2 += np.einsum('ij,ij->i', da, da)[:, None]
+        d2 += np.einsum('ij,ij->i', db, db)[None, :]
+        np.maximum(d2, 0.0, out=d2)
+        rows = np.arange(len(da))
+        two = np.argpartition(d2, 1, axis=1)[:, :2]
+        dist = d2[rows[:, None], two]
+        order = np.argsort(dist, axis=1, kind='stable')
+        two = np.take_along_axis(two, order, 1)
+        dist = np.sqrt(np.take_along_axis(dist, order, 1))
+        ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-12)
+        mutual = d2.argmin(axis=0)[two[:, 0]] == rows
+        ok = (ratio < self.config.sift_ratio) & mutual
+        if not ok.any():
             return empty_matches()
-        return Matches(np.array(rows, np.int64), np.array(scores, np.float32))
+        return Matches(np.stack([rows[ok], two[ok, 0]], 1).astype(np.int64),
+                       (1.0 - ratio[ok]).astype(np.float32))
 
 
 class LightGlueMatcher(Matcher):

@@ -85,11 +85,19 @@ class Pipeline:
                K_a: Optional[np.ndarray] = None, K_b: Optional[np.ndarray] = None,  # noqa: N803
                model: str = 'auto') -> Verified:
         """Geometric verification of ``matches`` with this pipeline's thresholds."""
+        return self.verify_points(a.keypoints, b.keypoints, matches, K_a, K_b, model)
+
+    def verify_points(self, kp_a: np.ndarray, kp_b: np.ndarray, matches: Matches,
+                      K_a: Optional[np.ndarray] = None,  # noqa: N803
+                      K_b: Optional[np.ndarray] = None,  # noqa: N803
+                      model: str = 'auto') -> Verified:
+        """Verify matches between two keypoint arrays with this pipeline's thresholds."""
         c = self.config
-        return verify_matches(a.keypoints, b.keypoints, matches, K_a, K_b, model=model,
+        return verify_matches(kp_a, kp_b, matches, K_a, K_b, model=model,
                               max_error_px=c.ransac_max_error_px, min_inliers=c.min_inliers,
                               confidence=c.ransac_confidence,
-                              max_iterations=c.ransac_max_iterations)
+                              max_iterations=c.ransac_max_iterations,
+                              prefilter=c.ransac_prefilter)
 
 
 _CACHE: Dict[Tuple[str, FeatureConfig], Pipeline] = {}

@@ -42,6 +42,23 @@ def _normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
     return h[:, :2] / h[:, 2:]
 
 
+def _prefiltered(pa: np.ndarray, pb: np.ndarray, max_error_px: float, confidence: float,
+                 max_iterations: int) -> np.ndarray:
+    """Return the indices of the matches a fundamental matrix or a homography accepts."""
+    keep = np.zeros(len(pa), bool)
+    for fit in (lambda: cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, max_error_px,
+                                               confidence, max_iterations),
+                lambda: cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, max_error_px,
+                                           maxIters=max_iterations, confidence=confidence)):
+        try:
+            _, mask = fit()
+        except cv2.error:
+            continue
+        if mask is not None:
+            keep |= mask.ravel().astype(bool)
+    return np.flatnonzero(keep)
+
+
 def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
                    matches: Union[Matches, np.ndarray],
                    K_a: Optional[np.ndarray] = None,  # noqa: N803
@@ -49,12 +66,17 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
                    model: str = 'auto', max_error_px: float = _DEFAULT.ransac_max_error_px,
                    min_inliers: int = _DEFAULT.min_inliers,
                    confidence: float = _DEFAULT.ransac_confidence,
-                   max_iterations: int = _DEFAULT.ransac_max_iterations) -> Verified:
+                   max_iterations: int = _DEFAULT.ransac_max_iterations,
+                   prefilter: bool = _DEFAULT.ransac_prefilter) -> Verified:
     """Fit a homography / essential / fundamental matrix to the matches with USAC MAGSAC++.
 
     'auto' picks 'essential' when both ``K_a`` and ``K_b`` are given, else 'fundamental'.
     The essential matrix is fitted on normalised coordinates with the pixel threshold divided
-    by the mean focal length, so ``K_a`` and ``K_b`` may differ.
+    by the mean focal length, so ``K_a`` and ``K_b`` may differ. With ``prefilter`` a pair is
+    first checked by a fundamental matrix and a homography (cheap minimal solvers) at twice
+    the threshold: when together they explain fewer than ``min_inliers`` matches, no essential
+    matrix can, and the pair is rejected without the 5-point search, which on such pairs runs
+    all its iterations (the homography covers planar scenes, where F is degenerate).
     """
     if model not in MODELS:
         raise FeatureError(f'unknown verification model {model!r}; known: {MODELS}')
@@ -79,6 +101,13 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
         else:
             K_a, K_b = np.asarray(K_a, np.float64), np.asarray(K_b, np.float64)  # noqa: N806
             f = 0.25 * (K_a[0, 0] + K_a[1, 1] + K_b[0, 0] + K_b[1, 1])
+            if prefilter:
+                # any set of matches that an essential matrix explains, a fundamental matrix
+                # (or, for a plane, a homography) explains too: when those find too few at
+                # twice the threshold, the slow 5-point search cannot succeed
+                gate = _prefiltered(pa, pb, 2.0 * max_error_px, confidence, max_iterations)
+                if len(gate) < max(min_inliers, _MIN_POINTS[model]):
+                    return _rejected(m, len(gate))
             na, nb = _normalise(pa, K_a), _normalise(pb, K_b)
             mat, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.USAC_MAGSAC, confidence,
                                              max_error_px / f, maxIters=max_iterations)

@@ -303,6 +303,17 @@ class Mapper:
                 out[img.obs.image_id] = r
         return out
 
+    def pose(self, image_id: Hashable,
+             with_covariance: Optional[bool] = None) -> Optional[PoseResult]:
+        """One image's pose as :meth:`poses` gives it (None when it has none yet)."""
+        img = self.images.get(image_id)
+        if img is None:
+            return None
+        s = self.state
+        wc = s.cfg.compute_covariance if with_covariance is None else with_covariance
+        s.covs.mark_stale(s.graph)
+        return self._pose_of(img, wc)
+
     def _changed_poses(self, tol_m: float = 1e-3) -> Dict[Hashable, PoseResult]:
         out = {}
         for img_id, r in self.poses(with_covariance=False).items():
