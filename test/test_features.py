@@ -343,8 +343,12 @@ def test_nn_matcher_equals_brute_force_mutual_ratio():
     assert np.all((got.scores > 0) & (got.scores <= 1))
 
 
-def test_essential_prefilter_keeps_the_inliers_and_rejects_noise():
-    """The F/H gate changes no inlier set of a real pair and turns noise away."""
+def test_ransac_iterations_bounded_by_min_inliers(monkeypatch):
+    """The search stops once a model of min_inliers would have been found; same inliers."""
+    from cvdsfm_ros.core.features import verify as V
+    assert V._iterations_for(15, 30, 5, 0.9999) == 291  # (1/2)^5 per draw
+    assert V._iterations_for(15, 15, 5, 0.9999) == 1
+    assert V._iterations_for(0, 30, 5, 0.9999) > 10 ** 9
     rng = np.random.default_rng(2)
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     X = np.c_[rng.uniform(-5, 5, (120, 2)), rng.uniform(8, 15, 120)]
@@ -352,9 +356,7 @@ def test_essential_prefilter_keeps_the_inliers_and_rejects_noise():
     pa, pb = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
     pb[80:] = rng.uniform(0, 640, (40, 2))
     idx = np.c_[np.arange(120), np.arange(120)]
-    on = verify_matches(pa, pb, idx, K, K, prefilter=True)
-    off = verify_matches(pa, pb, idx, K, K, prefilter=False)
-    assert on.num_inliers >= 78 and np.array_equal(on.inliers, off.inliers)
-    noise = verify_matches(rng.uniform(0, 640, (40, 2)), rng.uniform(0, 480, (40, 2)),
-                           idx[:40], K, K, min_inliers=15, prefilter=True)
-    assert noise.geometry_type == 'none' and noise.candidate_inliers < 15
+    capped = verify_matches(pa, pb, idx, K, K, min_inliers=15)
+    monkeypatch.setattr(V, '_iterations_for', lambda *a: 2 ** 31 - 1)
+    full = verify_matches(pa, pb, idx, K, K, min_inliers=15)
+    assert capped.num_inliers >= 78 and np.array_equal(capped.inliers, full.inliers)

@@ -155,6 +155,28 @@ def test_reprojection_from_epsg4326(tmp_path, frame):
         assert abs(tile.image[v, u, 1] - (row - 0.5)) < 0.6
 
 
+@pytest.mark.parametrize('crs', ['utm', 'EPSG:4326'])
+def test_grid_projection_equals_every_pixel(tmp_path, frame, crs):
+    """A tile's pixel -> raster map, exact at grid nodes and bilinear between, is the dense one."""
+    if crs == 'utm':
+        e0, n0 = frame.lla_to_utm(DATUM.lat_deg, DATUM.lon_deg)
+        transform, crs = from_origin(float(e0) - 50.0, float(n0) + 50.0, 0.5, 0.5), \
+            f'EPSG:{frame.utm_epsg}'
+    else:
+        dlat, dlon = 0.5 / 111_200.0, 0.5 / (111_320.0 * np.cos(np.radians(DATUM.lat_deg)))
+        transform = from_origin(DATUM.lon_deg - 100 * dlon, DATUM.lat_deg + 100 * dlat, dlon,
+                                dlat)
+    path = tmp_path / 'r.tif'
+    _write(path, _pattern(200, 200), crs, transform)
+    r = GeoRaster(path, frame)
+    for w, h, s in [(150, 97, 0.5), (512, 512, 0.3), (2, 300, 0.5)]:
+        col, row = r._raster_px_of_grid(-30.0, 40.0, w, h, s)
+        uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        want_c, want_r = r.enu_to_raster_px(-30.0 + (uu + 0.5) * s, 40.0 - (vv + 0.5) * s)
+        assert col.shape == row.shape == (h, w)
+        assert np.abs(col - want_c).max() < 1e-3 and np.abs(row - want_r).max() < 1e-3
+
+
 def test_brighton_ortho():
     """Check: brighton ortho."""
     if not ORTHO.exists():

@@ -244,14 +244,41 @@ class GeoRaster:
     def _make_tile(self, cx: float, cy: float, w: int, h: int, s: float) -> Tile:
         e0, n0 = cx - 0.5 * w * s, cy + 0.5 * h * s
         gt = (e0, s, 0.0, n0, 0.0, -s)
-        uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-        east = e0 + (uu + 0.5) * s
-        north = n0 - (vv + 0.5) * s
-        col, row = self.enu_to_raster_px(east.ravel(), north.ravel())
-        col, row = col.reshape(h, w), row.reshape(h, w)
+        col, row = self._raster_px_of_grid(e0, n0, w, h, s)
         image, mask = self._sample(col, row, s)
         return Tile(image=image, mask=mask, crs=enu_crs_string(self.frame), geotransform=gt,
                     m_per_px=s, center_enu_m=(cx, cy))
+
+    def _raster_px_of_grid(self, e0: float, n0: float, w: int, h: int, s: float,
+                           step_px: int = 32,
+                           tol_px: float = 1e-3) -> Tuple[np.ndarray, np.ndarray]:
+        """Raster column, row of every tile pixel centre, shape (h, w) each.
+
+        The projection is exact at nodes every ``step_px`` pixels and bilinear between them
+        (a map projection is smooth over a tile: the error, checked at the cell centres, is
+        far below ``tol_px``; where it is not, every pixel is projected, as for tiny tiles).
+        """
+        def exact(u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+            return self.enu_to_raster_px(e0 + (u + 0.5) * s, n0 - (v + 0.5) * s)
+
+        us = np.unique(np.r_[np.arange(0, w, step_px), w - 1]).astype(float)
+        vs = np.unique(np.r_[np.arange(0, h, step_px), h - 1]).astype(float)
+        if len(us) < 3 or len(vs) < 3:
+            uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+            col, row = exact(uu.ravel(), vv.ravel())
+            return col.reshape(h, w), row.reshape(h, w)
+        gu, gv = np.meshgrid(us, vs)
+        nodes = [c.reshape(gu.shape) for c in exact(gu.ravel(), gv.ravel())]
+        mu, mv = np.meshgrid(0.5 * (us[1:] + us[:-1]), 0.5 * (vs[1:] + vs[:-1]))
+        check = exact(mu.ravel(), mv.ravel())
+        for grid, want in zip(nodes, check):
+            got = _bilinear(grid, us, vs, mu[0], mv[:, 0]).ravel()
+            if np.abs(got - want).max() > tol_px:
+                uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+                col, row = exact(uu.ravel(), vv.ravel())
+                return col.reshape(h, w), row.reshape(h, w)
+        u, v = np.arange(w, dtype=float), np.arange(h, dtype=float)
+        return _bilinear(nodes[0], us, vs, u, v), _bilinear(nodes[1], us, vs, u, v)
 
     def _sample(self, col: np.ndarray, row: np.ndarray, s: float):
         """Sample the raster at (corner-convention) pixel positions through a window read."""
@@ -289,6 +316,17 @@ class GeoRaster:
                       borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
         out[~m] = 0
         return out.reshape(h, w, 3), m.reshape(h, w)
+
+
+def _bilinear(grid: np.ndarray, us: np.ndarray, vs: np.ndarray, u: np.ndarray,
+              v: np.ndarray) -> np.ndarray:
+    """Interpolate values at nodes (vs x us) bilinearly at every (v, u), shape (len v, len u)."""
+    iu = np.clip(np.searchsorted(us, u, side='right') - 1, 0, len(us) - 2)
+    iv = np.clip(np.searchsorted(vs, v, side='right') - 1, 0, len(vs) - 2)
+    tu = (u - us[iu]) / (us[iu + 1] - us[iu])
+    tv = ((v - vs[iv]) / (vs[iv + 1] - vs[iv]))[:, None]
+    along = grid[:, iu] * (1.0 - tu) + grid[:, iu + 1] * tu
+    return along[iv] * (1.0 - tv) + along[iv + 1] * tv
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:

@@ -51,10 +51,6 @@ class FeatureConfig:
         'help': 'USAC iteration cap', 'min': 10, 'max': 1000000})
     min_inliers: int = field(default=15, metadata={
         'help': 'fewer verified inliers than this reject the pair', 'min': 0, 'max': 100000})
-    ransac_prefilter: bool = field(default=True, metadata={
-        'help': 'essential-matrix checks reject a pair at once when a fundamental matrix and '
-                'a homography at twice the threshold explain fewer than min_inliers matches '
-                '(the 5-point search would fail after all its iterations)'})
 
 
 @dataclass(frozen=True)

@@ -96,8 +96,7 @@ class Pipeline:
         return verify_matches(kp_a, kp_b, matches, K_a, K_b, model=model,
                               max_error_px=c.ransac_max_error_px, min_inliers=c.min_inliers,
                               confidence=c.ransac_confidence,
-                              max_iterations=c.ransac_max_iterations,
-                              prefilter=c.ransac_prefilter)
+                              max_iterations=c.ransac_max_iterations)
 
 
 _CACHE: Dict[Tuple[str, FeatureConfig], Pipeline] = {}

@@ -42,21 +42,18 @@ def _normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
     return h[:, :2] / h[:, 2:]
 
 
-def _prefiltered(pa: np.ndarray, pb: np.ndarray, max_error_px: float, confidence: float,
-                 max_iterations: int) -> np.ndarray:
-    """Return the indices of the matches a fundamental matrix or a homography accepts."""
-    keep = np.zeros(len(pa), bool)
-    for fit in (lambda: cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, max_error_px,
-                                               confidence, max_iterations),
-                lambda: cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, max_error_px,
-                                           maxIters=max_iterations, confidence=confidence)):
-        try:
-            _, mask = fit()
-        except cv2.error:
-            continue
-        if mask is not None:
-            keep |= mask.ravel().astype(bool)
-    return np.flatnonzero(keep)
+def _iterations_for(inliers: int, matches: int, sample: int, confidence: float) -> int:
+    """Return the RANSAC iterations that draw an all-inlier sample with ``confidence``.
+
+    That is for a model with ``inliers`` of ``matches``: a search that found no model with at
+    least that many inliers after so many iterations has none with that confidence.
+    """
+    if inliers <= 0 or matches <= 0:
+        return 2 ** 31 - 1
+    p_all = min(1.0, inliers / matches) ** sample
+    if p_all >= 1.0:
+        return 1
+    return int(np.ceil(np.log(1.0 - confidence) / np.log1p(-p_all)))
 
 
 def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
@@ -66,17 +63,14 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
                    model: str = 'auto', max_error_px: float = _DEFAULT.ransac_max_error_px,
                    min_inliers: int = _DEFAULT.min_inliers,
                    confidence: float = _DEFAULT.ransac_confidence,
-                   max_iterations: int = _DEFAULT.ransac_max_iterations,
-                   prefilter: bool = _DEFAULT.ransac_prefilter) -> Verified:
+                   max_iterations: int = _DEFAULT.ransac_max_iterations) -> Verified:
     """Fit a homography / essential / fundamental matrix to the matches with USAC MAGSAC++.
 
     'auto' picks 'essential' when both ``K_a`` and ``K_b`` are given, else 'fundamental'.
     The essential matrix is fitted on normalised coordinates with the pixel threshold divided
-    by the mean focal length, so ``K_a`` and ``K_b`` may differ. With ``prefilter`` a pair is
-    first checked by a fundamental matrix and a homography (cheap minimal solvers) at twice
-    the threshold: when together they explain fewer than ``min_inliers`` matches, no essential
-    matrix can, and the pair is rejected without the 5-point search, which on such pairs runs
-    all its iterations (the homography covers planar scenes, where F is degenerate).
+    by the mean focal length, so ``K_a`` and ``K_b`` may differ. The search stops after the
+    iterations that find a model of ``min_inliers`` inliers with ``confidence`` (or
+    ``max_iterations``, when fewer): on a pair without one, it would otherwise run them all.
     """
     if model not in MODELS:
         raise FeatureError(f'unknown verification model {model!r}; known: {MODELS}')
@@ -87,8 +81,12 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
         model = 'essential' if K_a is not None and K_b is not None else 'fundamental'
     if model == 'essential' and (K_a is None or K_b is None):
         raise FeatureError('essential-matrix verification needs both K_a and K_b')
-    if m < max(_MIN_POINTS[model], 1):
-        return _rejected(m)
+    if m < max(_MIN_POINTS[model], min_inliers, 1):
+        return _rejected(m)  # too few to reach min_inliers: no model is fitted
+    # Enough iterations to find a model of min_inliers inliers with this confidence: MAGSAC
+    # would otherwise search all max_iterations on a pair that has none (most rejected pairs).
+    max_iterations = min(max_iterations, _iterations_for(min_inliers, m, _MIN_POINTS[model],
+                                                         confidence))
     pa = np.asarray(kp_a, np.float64)[idx[:, 0]]
     pb = np.asarray(kp_b, np.float64)[idx[:, 1]]
     try:
@@ -101,13 +99,6 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
         else:
             K_a, K_b = np.asarray(K_a, np.float64), np.asarray(K_b, np.float64)  # noqa: N806
             f = 0.25 * (K_a[0, 0] + K_a[1, 1] + K_b[0, 0] + K_b[1, 1])
-            if prefilter:
-                # any set of matches that an essential matrix explains, a fundamental matrix
-                # (or, for a plane, a homography) explains too: when those find too few at
-                # twice the threshold, the slow 5-point search cannot succeed
-                gate = _prefiltered(pa, pb, 2.0 * max_error_px, confidence, max_iterations)
-                if len(gate) < max(min_inliers, _MIN_POINTS[model]):
-                    return _rejected(m, len(gate))
             na, nb = _normalise(pa, K_a), _normalise(pb, K_b)
             mat, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.USAC_MAGSAC, confidence,
                                              max_error_px / f, maxIters=max_iterations)
