@@ -87,6 +87,9 @@ TARGET_P50_S, TARGET_P95_S = 1.0, 3.0
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     """Parse the command line."""
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('--worlds', nargs='+', type=Path, default=[],
+                   help='world folders to run as they are (e.g. a real set written by cvdsfm '
+                   'export), after the presets')
     p.add_argument('--presets', nargs='+', default=['tiny', 'small'],
                    help='synthetic world presets (default: tiny small)')
     p.add_argument('--seed', type=int, default=0, help='world seed (default 0)')
@@ -230,7 +233,7 @@ class Monitor:
         self.seen = Seen()
         self.registered = CameraPose.MODE_REGISTERED
         self.image_subs: List[Any] = []
-        self.vehicles: List[str] = []
+        self.vehicles: Any = None
         node.create_subscription(CameraPose, POSE_TOPIC, self._on_pose, RELIABLE_QOS)
         node.create_subscription(FrontendStatus, '/feature_matcher/status', self._on_frontend,
                                  RELIABLE_QOS)
@@ -243,20 +246,22 @@ class Monitor:
                                  lambda raw: self._on_stage('prior_t', raw), RELIABLE_QOS,
                                  raw=True)
 
-    def watch_images(self, vehicles: Sequence[str]) -> None:
+    def watch_images(self, vehicles: Sequence[str], compressed: bool = False) -> None:
         """Subscribe (raw, sensor data QoS) to the image topic of each vehicle."""
         from rclpy.qos import qos_profile_sensor_data
-        from sensor_msgs.msg import Image
-        if list(vehicles) == self.vehicles:
+        from sensor_msgs.msg import CompressedImage, Image
+        key = (list(vehicles), compressed)
+        if key == self.vehicles:
             return
-        self.vehicles = list(vehicles)
+        self.vehicles = key
         for sub in self.image_subs:
             self.node.destroy_subscription(sub)
         self.image_subs = []
         for v in vehicles:
             self.image_subs.append(self.node.create_subscription(
-                Image, f'/{v}/image', lambda raw, v=v: self._on_image(v, raw),
-                qos_profile_sensor_data, raw=True))
+                CompressedImage if compressed else Image,
+                f'/{v}/image/compressed' if compressed else f'/{v}/image',
+                lambda raw, v=v: self._on_image(v, raw), qos_profile_sensor_data, raw=True))
 
     def reset(self) -> None:
         """Forget everything seen (before a run)."""
@@ -404,7 +409,8 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
     params = write_params(world, run_dir, args.features)
     recording = run_dir / 'poses.mcap'
     monitor.reset()
-    monitor.watch_images(frames.vehicles)
+    monitor.watch_images(frames.vehicles, bool(json.loads(
+        (world / 'world.json').read_text()).get('compressed')))
     node_log = open(run_dir / 'nodes.log', 'w')
     player_log = open(run_dir / 'player.log', 'w')
     record_log = open(run_dir / 'record.log', 'w')
@@ -702,10 +708,11 @@ def run(args: argparse.Namespace) -> int:
     rows: List[str] = []
     status = 0
     try:
-        for preset in args.presets:
-            base = out / f'{preset}_{args.seed}'
+        runs = [(p, None) for p in args.presets] + [(w.name, w) for w in args.worlds]
+        for preset, given in runs:
+            base = out / (f'{preset}_{args.seed}' if given is None else f'world_{preset}')
             base.mkdir(parents=True, exist_ok=True)
-            world = world_dir(base, preset, args.seed)
+            world = world_dir(base, preset, args.seed) if given is None else given.resolve()
             frames = read_frames(world)
             off, _ = offline(world, base / 'offline', args.features, args.rerun_offline)
             for rate in args.rates:

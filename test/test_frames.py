@@ -66,3 +66,24 @@ def test_nav_covariance_inflation_reaches_the_gate_and_no_further():
     assert k > 1.0
     assert np.isclose(d @ np.linalg.solve(k * cov + fix, d), 13.8, rtol=1e-4)
     assert inflation_to_gate(np.array([1.0, 1.0]), cov, fix, 13.8) == 1.0
+
+
+def test_imu_tilt_gives_the_camera_elevation_and_roll():
+    """An IMU that measured tilt gives the optical axis' elevation; one that did not, none."""
+    from types import SimpleNamespace as NS
+
+    from cvdsfm_ros.core.rotations import quat_from_matrix
+    from cvdsfm_ros.nodes.fixes import HeadingBuffer
+    vehicles = NS(names=['drone0'], heading_max_age_s=1.0,
+                  mount=lambda v: mount_transform([0, 0, 0], np.radians([0.0, 35.0, 0.0])))
+    buf = HeadingBuffer(vehicles)
+    for tilt_var in (0.01, 1e6):
+        w, x, y, z = quat_from_matrix(rpy_matrix(np.radians(4.0), np.radians(10.0), 0.7))
+        msg = NS(header=NS(stamp=NS(sec=int(tilt_var), nanosec=0)),
+                 orientation=NS(w=w, x=x, y=y, z=z),
+                 orientation_covariance=[tilt_var, 0, 0, 0, tilt_var, 0, 0, 0, 0.01])
+        assert buf.add('drone0', msg)
+    measured = buf.nearest('drone0', 0)
+    # body pitched 10 deg nose down, camera 35 deg below the body's x axis: 45 deg down
+    assert abs(measured.elevation_deg + 45.0) < 0.5 and abs(measured.roll_deg) < 6.0
+    assert buf.nearest('drone0', int(1e6 * 1e9)).elevation_deg is None

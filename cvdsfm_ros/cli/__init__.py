@@ -24,6 +24,7 @@ COMMANDS = {
     'match': 'match',
     'locate': 'locate',
     'run': 'run',
+    'export': 'export',
     'compare': 'compare',
     'train-crossview': 'train_crossview',
 }
@@ -39,6 +40,7 @@ HELP = {
     'match': 'extract and match features between two images',
     'locate': 'register one image against a satellite GeoTIFF',
     'run': 'run the localization pipeline offline on a dataset',
+    'export': 'write a dataset as a world the node graph replays (bag, frames, GPS)',
     'compare': 'run this system and the COLMAP baselines on one dataset: paper-style tables',
     'train-crossview': 'train the learned cross-view model on synthetic worlds',
 }

@@ -95,6 +95,8 @@ def graph_params(world: Path, features: str, path: Path,
     common = {'datum.lat_deg': float(datum['lat_deg']), 'datum.lon_deg': float(datum['lon_deg']),
               'datum.alt_m': float(datum['alt_m']),
               'vehicles.names': list(vehicles), 'vehicles.kinds': list(vehicles.values())}
+    if meta.get('compressed'):  # images as the camera's own JPEG / PNG files
+        common['vehicles.compressed'] = True
     mounts = [meta.get('vehicles', {}).get(v, {}).get('camera_mount_rpy_deg') for v in vehicles]
     if all(mounts):
         common['vehicles.camera_mount_rpy_deg'] = [float(x) for m in mounts for x in m]

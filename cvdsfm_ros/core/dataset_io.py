@@ -40,7 +40,8 @@ FRAMES_COLUMNS = (
     'name', 'kind', 'vehicle', 'stamp_ns', 'width_px', 'height_px', 'fx_px', 'fy_px', 'cx_px',
     'cy_px', 'gt_e_m', 'gt_n_m', 'gt_u_m', 'gt_qw', 'gt_qx', 'gt_qy', 'gt_qz', 'gt_lat_deg',
     'gt_lon_deg', 'gt_alt_m', 'gps_e_m', 'gps_n_m', 'gps_u_m', 'gps_sigma_h_m', 'gps_sigma_v_m',
-    'heading_rad', 'heading_sigma_rad', 'altitude_agl_m')
+    'heading_rad', 'heading_sigma_rad', 'altitude_agl_m', 'pitch_deg', 'roll_deg',
+    'camera_height_m')
 REAL_REQUIRED = ('image', 'lat', 'lon', 'alt')
 GpsSource = Union[str, Path, None]
 
@@ -207,7 +208,8 @@ def _synthetic_frame(r: Dict[str, str], path: Path) -> Frame:
                      gps_sigma_m=None if sh is None else np.array([sh, sh, sv or sh]),
                      heading_rad=_opt(r, 'heading_rad'),
                      heading_sigma_rad=_opt(r, 'heading_sigma_rad'),
-                     altitude_agl_m=_opt(r, 'altitude_agl_m'))
+                     altitude_agl_m=_opt(r, 'altitude_agl_m'), pitch_deg=_opt(r, 'pitch_deg'),
+                     roll_deg=_opt(r, 'roll_deg'), camera_height_m=_opt(r, 'camera_height_m'))
     except ValueError as e:
         raise DatasetError(f'{path}: {e}') from None
 
@@ -239,7 +241,8 @@ def write_frames_csv(dataset: Dataset, path: Union[str, Path]) -> None:
             sig_hv = [None, None] if sig is None else [float(sig[0]), float(np.ravel(sig)[-1])]
             w.writerow([f.name, f.kind, f.vehicle, int(f.stamp_ns), *intr,
                         *(fmt(v) for v in gt + q + lla + gps + sig_hv),
-                        fmt(f.heading_rad), fmt(f.heading_sigma_rad), fmt(f.altitude_agl_m)])
+                        fmt(f.heading_rad), fmt(f.heading_sigma_rad), fmt(f.altitude_agl_m),
+                        fmt(f.pitch_deg), fmt(f.roll_deg), fmt(f.camera_height_m)])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -158,14 +158,6 @@ class CrossViewNodeConfig:
                               'sees it) instead of crossview.ground.pitch_deg, once there is one')
     queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
                          min=1, max=1000)
-    dem_path: str = _f('', 'optional DEM/DSM GeoTIFF (ellipsoidal metres): the terrain under a '
-                       'drone, whose fix altitude minus it is its height above ground',
-                       read_only=True)
-    ground_height_m: float = _f(0.0, 'terrain height (map frame, up) where neither the DEM nor '
-                                'ground vehicles\' fixes (altitude minus camera height) say',
-                                min=-1e4, max=1e4)
-    ground_camera_height_m: float = _f(2.0, 'ground cameras\' height above the terrain',
-                                       min=0.0, max=100.0)
     aerial_estimator: str = _f('aerial_homography', 'estimator for drone images',
                                read_only=True, choices=('aerial_homography', 'learned'))
     ground_estimator: str = _f('ground_bev_correlation', 'estimator for ground images',
@@ -188,6 +180,19 @@ class FeatureMatcherNodeConfig:
     status_period_s: float = _f(1.0, 'status publishing period', min=0.05, max=60.0)
     max_kept_images: int = _f(500, 'earlier images kept for pair selection (the oldest are '
                               'forgotten)', min=1, max=1000000)
+
+
+@dataclass(frozen=True)
+class TerrainConfig:
+    """The terrain under the vehicles (``terrain.*``): a drone's height above ground from it."""
+
+    dem_path: str = _f('', 'optional DEM/DSM GeoTIFF (ellipsoidal metres): the terrain under a '
+                       'drone, whose fix altitude minus it is its height above ground')
+    ground_height_m: float = _f(0.0, 'terrain height (map frame, up) where neither the DEM nor '
+                                'ground vehicles\' fixes (altitude minus camera height) say',
+                                min=-1e4, max=1e4)
+    ground_camera_height_m: float = _f(2.0, 'ground cameras\' height above the terrain',
+                                       min=0.0, max=100.0)
 
 
 @dataclass(frozen=True)
@@ -313,8 +318,9 @@ def node_parameters() -> Dict[str, List[Tuple[str, type]]]:
     out: Dict[str, List[Tuple[str, type]]] = {
         'tile_server': [('', TileServerConfig), ('datum.', DatumConfig)],
         'cross_view_prior': [('', CrossViewNodeConfig), ('datum.', DatumConfig),
-                             ('vehicles.', VehiclesConfig)],
-        'feature_matcher': [('', FeatureMatcherNodeConfig), ('vehicles.', VehiclesConfig)],
+                             ('vehicles.', VehiclesConfig), ('terrain.', TerrainConfig)],
+        'feature_matcher': [('', FeatureMatcherNodeConfig), ('vehicles.', VehiclesConfig),
+                            ('datum.', DatumConfig), ('terrain.', TerrainConfig)],
         'mapper': [('', MapperNodeConfig), ('datum.', DatumConfig),
                    ('vehicles.', VehiclesConfig)],
         'bag_player': [('', BagPlayerNodeConfig)],

@@ -21,11 +21,12 @@ from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
 from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
                                      stamp_to_ns, subscribe_vehicle_sensors)
-from cvdsfm_ros.nodes.configs import CrossViewNodeConfig, DatumConfig, VehiclesConfig
+from cvdsfm_ros.nodes.configs import (CrossViewNodeConfig, DatumConfig, TerrainConfig,
+                                      VehiclesConfig)
 from cvdsfm_ros.nodes.conversions import covariance3_to_list, tile_from_msg
 from cvdsfm_ros.nodes.fixes import MapPoseBuffer
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
-from cvdsfm_ros.nodes.vehicle_inputs import VehicleInputs
+from cvdsfm_ros.nodes.vehicle_inputs import NodeTerrain, VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 
@@ -77,9 +78,8 @@ class CrossViewPriorNode(Node):
             if self.cfg.raster_path:
                 from cvdsfm_ros.core.tiles import GeoRaster
                 self.raster = GeoRaster(self.cfg.raster_path, self.frame)
-            from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
-            dem = DemRaster(self.cfg.dem_path, self.frame) if self.cfg.dem_path else None
-            self.terrain = TerrainModel(self.cfg.ground_height_m, 0.0, dem)
+            self.terrain = NodeTerrain(declare_config(self, TerrainConfig, 'terrain.'),
+                                       self.frame)
         except ConfigError:  # a bad parameter value: the node refuses to start
             raise
         except Exception as e:  # noqa: BLE001 - report and stay up, publishing nothing false
@@ -161,8 +161,8 @@ class CrossViewPriorNode(Node):
             vehicle, stamp_ns, self.cfg.map_pose_max_age_s)
         if coarse is not None:
             gps_xy, sigma = coarse.enu_m[:2], coarse.sigma_h_m
-            altitude = self._height_above_terrain(vehicle, kind, coarse.enu_m, fix is not None,
-                                                  coarse.sigma_h_m)
+            altitude = self.terrain.height_above(vehicle, kind, coarse.enu_m, fix is not None,
+                                                 coarse.sigma_h_m)
         compass = self.headings.nearest(vehicle, stamp_ns)
         if compass is not None:  # a heading measurement, as offline
             heading, heading_sigma = compass.yaw_rad, compass.sigma_rad
@@ -193,18 +193,6 @@ class CrossViewPriorNode(Node):
             self.priors_valid += 1
         else:
             self.priors_invalid += 1
-
-    def _height_above_terrain(self, vehicle: str, kind: str, enu_m: np.ndarray,
-                              is_fix: bool, sigma_m: float) -> Optional[float]:
-        """Return a drone's height above the terrain under it; ground fixes add samples."""
-        xy = np.asarray(enu_m[:2], float)
-        if kind != 'aerial':
-            if is_fix:  # one sample per vehicle and 10 m cell: bounded by the area driven
-                key = (vehicle, int(xy[0] // 10.0), int(xy[1] // 10.0))
-                self.terrain.add_sample(key, xy, float(enu_m[2]) - self.cfg.ground_camera_height_m,
-                                        2.0 * float(sigma_m))
-            return None
-        return self.terrain.height_above(enu_m)
 
     def close(self) -> None:
         """Stop the worker thread."""

@@ -19,9 +19,10 @@ from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
                                      stamp_to_ns, subscribe_vehicle_sensors)
-from cvdsfm_ros.nodes.configs import DatumConfig, FeatureMatcherNodeConfig, VehiclesConfig
+from cvdsfm_ros.nodes.configs import (DatumConfig, FeatureMatcherNodeConfig, TerrainConfig,
+                                      VehiclesConfig)
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
-from cvdsfm_ros.nodes.vehicle_inputs import VehicleInputs
+from cvdsfm_ros.nodes.vehicle_inputs import NodeTerrain, VehicleInputs
 from cvdsfm_ros.nodes.worker import BoundedWorker
 
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
@@ -63,6 +64,7 @@ class FeatureMatcher(Node):
         self.vehicles = declare_config(self, VehiclesConfig, 'vehicles.')
         self.datum = declare_config(self, DatumConfig, 'datum.')
         self.frame = LocalFrame(Datum(self.datum.lat_deg, self.datum.lon_deg, self.datum.alt_m))
+        self.terrain = NodeTerrain(declare_config(self, TerrainConfig, 'terrain.'), self.frame)
         from cvdsfm_ros.msg import FrontendStatus, ImageFeatures, ImageMatches
         self.features_pub = self.create_publisher(ImageFeatures, self.cfg.features_topic,
                                                   RELIABLE_QOS)
@@ -140,9 +142,10 @@ class FeatureMatcher(Node):
         heading = self.headings.nearest(vehicle, stamp_ns)
         intr = self.inputs.intrinsics.get(vehicle)
         K = intr.K if intr is not None else None  # noqa: N806
-        fi = self.front.image(iid, vehicle, self.kinds.get(vehicle, 'ground'), image, K,
-                              None if fix is None else fix.enu_m,
-                              None if heading is None else heading.yaw_rad)
+        kind = self.kinds.get(vehicle, 'ground')
+        fi = self.front.image(iid, vehicle, kind, image, K, None if fix is None else fix.enu_m,
+                              None if heading is None else heading.yaw_rad,
+                              self._attitude(vehicle, kind, fix, heading))
         with self.lock:
             earlier = self.seen.snapshot()
         matched = self.front.match(fi, earlier)
@@ -156,6 +159,22 @@ class FeatureMatcher(Node):
         if first_forgotten:
             self.get_logger().info(f'keeping the newest {self.cfg.max_kept_images} images for '
                                    'pair selection: older ones are forgotten from now on')
+
+    def _attitude(self, vehicle: str, kind: str, fix: Any, heading: Any) -> Any:
+        """Return the camera's tilt and height above ground (bird's-eye views) where known.
+
+        The tilt comes from the IMU when it measured it; the height is the configured camera
+        height of a ground vehicle, or a drone's fix altitude above the terrain under it.
+        """
+        from cvdsfm_ros.core.features.frontend import Attitude
+        height = None
+        if fix is not None:
+            height = self.terrain.height_above(vehicle, kind, fix.enu_m, True, fix.sigma_h_m)
+        if kind != 'aerial':
+            height = self.terrain.camera_height_m
+        if heading is None or heading.elevation_deg is None or not height or height <= 0:
+            return None
+        return Attitude(heading.elevation_deg, heading.roll_deg or 0.0, float(height))
 
     def _features_msg(self, header: Any, fi: Any) -> Any:
         from cvdsfm_ros.msg import ImageFeatures

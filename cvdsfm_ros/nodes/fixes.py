@@ -102,6 +102,10 @@ class Heading:
     stamp_ns: int
     yaw_rad: float
     sigma_rad: float
+    # The optical axis' elevation (-90 = nadir) and the roll about it, when the IMU measured
+    # its tilt (roll and pitch variances under 0.1 rad^2); else None.
+    elevation_deg: Optional[float] = None
+    roll_deg: Optional[float] = None
 
 
 class HeadingBuffer:
@@ -142,12 +146,18 @@ class HeadingBuffer:
         if problem is not None:
             self.rejects.refuse('heading', f'heading of {vehicle}', problem)
             return False
-        roll, pitch, yaw = rpy_of_matrix(matrix_from_quat(quat / np.linalg.norm(quat)))
-        if not (cov[0] < 0.1 and cov[4] < 0.1):  # tilt not measured: take the body as level
-            roll = pitch = 0.0
-        R_cam = rpy_matrix(roll, pitch, yaw) @ self.mounts[vehicle]  # noqa: N806
+        R_body = matrix_from_quat(quat / np.linalg.norm(quat))  # noqa: N806
+        tilt_known = bool(cov[0] < 0.1 and cov[4] < 0.1)
+        if not tilt_known:  # tilt not measured: take the body as level, with its yaw
+            R_body = rpy_matrix(0.0, 0.0, rpy_of_matrix(R_body)[2])  # noqa: N806
+        R_cam = R_body @ self.mounts[vehicle]  # noqa: N806
+        elevation = roll_cam = None
+        if tilt_known:
+            from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
+            down, about = tilt_of_rotation(R_cam)
+            elevation, roll_cam = -float(np.degrees(down)), float(np.degrees(about))
         h = Heading(stamp_to_ns(msg.header.stamp), yaw_of_rotation(R_cam),
-                    float(np.sqrt(var)))
+                    float(np.sqrt(var)), elevation, roll_cam)
         with self.lock:
             self.buf[vehicle].append(h)
         return True

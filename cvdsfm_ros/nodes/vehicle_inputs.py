@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any, Dict
+import threading
+from typing import Any, Dict, Optional
+
+import numpy as np
 
 from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
 from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
@@ -46,6 +49,35 @@ class VehicleInputs:
             self.rejects.refuse('image', f'image {iid}', ('undecodable', str(error)))
         else:
             self.errors.record(error, f'{doing} {iid}')
+
+
+class NodeTerrain:
+    """The terrain as a node knows it: the DEM, ground vehicles' fixes, else a default height.
+
+    Ground fixes add samples (altitude minus the camera's height, one per vehicle and 10 m
+    cell: bounded by the area driven); a drone's height above ground is its altitude minus the
+    terrain under it (:class:`cvdsfm_ros.core.terrain.TerrainModel`). Thread-safe.
+    """
+
+    def __init__(self, cfg: Any, frame: Any) -> None:
+        from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
+        dem = DemRaster(cfg.dem_path, frame) if cfg.dem_path else None
+        self.model = TerrainModel(cfg.ground_height_m, 0.0, dem)
+        self.camera_height_m = float(cfg.ground_camera_height_m)
+        self.lock = threading.Lock()
+
+    def height_above(self, vehicle: str, kind: str, enu_m: np.ndarray, is_fix: bool,
+                     sigma_m: float) -> Optional[float]:
+        """Return a drone's height above the terrain under it (None for a ground camera)."""
+        xy = np.asarray(enu_m[:2], float)
+        with self.lock:
+            if kind != 'aerial':
+                if is_fix:
+                    key = (vehicle, int(xy[0] // 10.0), int(xy[1] // 10.0))
+                    self.model.add_sample(key, xy, float(enu_m[2]) - self.camera_height_m,
+                                          2.0 * float(sigma_m))
+                return None
+            return self.model.height_above(enu_m)
 
 
 def _image_id(vehicle: str, msg: Any) -> str:

@@ -72,8 +72,14 @@ class GroundPlaneMatches:
 
 
 def tilt_of_rotation(R_map_cam: np.ndarray) -> Tuple[float, float]:  # noqa: N803
-    """Return (pitch_rad, roll_rad) of an optical-frame camera rotation (map z up)."""
-    roll, pitch, _ = rpy_of_matrix(np.asarray(R_map_cam, float) @ R_LINK_OPTICAL.T)
+    """Return (pitch_rad, roll_rad) of an optical-frame camera rotation (map z up).
+
+    Looking straight up or down, roll and yaw are one rotation: roll is 0 there.
+    """
+    R_link = np.asarray(R_map_cam, float) @ R_LINK_OPTICAL.T  # noqa: N806
+    roll, pitch, _ = rpy_of_matrix(R_link)
+    if np.hypot(R_link[2, 1], R_link[2, 2]) < 1e-9:
+        roll = 0.0
     return pitch, roll
 
 

@@ -72,51 +72,68 @@ class BagWriter:
         self._writer.write(self._conn(topic, msgtype), stamp_ns,
                            self.ts.serialize_cdr(msg, msgtype))
 
-    def write_frame(self, vehicle: str, stamp_ns: int, intrinsics: Intrinsics,
-                    rgb: np.ndarray, png: bytes, lla: Tuple[float, float, float],
+    def write_frame(self, vehicle: str, stamp_ns: int, intrinsics: Optional[Intrinsics],
+                    rgb: np.ndarray, png: bytes, lla: Optional[Tuple[float, float, float]],
                     sigma_h_m: float, sigma_v_m: float, heading_rad: Optional[float] = None,
-                    heading_sigma_rad: Optional[float] = None) -> None:
-        """Write a frame's image, camera info, GNSS fix and compass heading at its stamp."""
+                    heading_sigma_rad: Optional[float] = None,
+                    image_format: str = 'rgb8; png compressed bgr8',
+                    tilt_rad: Optional[Tuple[float, float]] = None,
+                    tilt_sigma_rad: float = 0.01) -> None:
+        """Write a frame's image, camera info, GNSS fix and compass heading at its stamp.
+
+        ``rgb`` may be just its shape's carrier when the bag is compressed: ``png`` holds the
+        encoded image (``image_format`` names it, e.g. ``jpeg`` for a camera's own file).
+        Without ``intrinsics`` no camera info, without ``lla`` no fix is written. With
+        ``tilt_rad`` = (roll, pitch) of the body (ROS RPY) the Imu's orientation carries them
+        with ``tilt_sigma_rad``; else roll and pitch are "not measured".
+        """
         t = self.ts.types
         ns = f'/{vehicle}'
         header = self._header(stamp_ns, camera_frame_id(vehicle))
         h, w = rgb.shape[:2]
         if self.compressed:
-            msg = t[COMPRESSED_T](header=header, format='rgb8; png compressed bgr8',
+            msg = t[COMPRESSED_T](header=header, format=image_format,
                                   data=np.frombuffer(png, np.uint8))
             self._write(f'{ns}/image/compressed', COMPRESSED_T, stamp_ns, msg)
         else:
             msg = t[IMAGE_T](header=header, height=h, width=w, encoding='rgb8', is_bigendian=0,
                              step=3 * w, data=np.ascontiguousarray(rgb).reshape(-1))
             self._write(f'{ns}/image', IMAGE_T, stamp_ns, msg)
-        k = intrinsics.K
-        p = np.zeros((3, 4))
-        p[:, :3] = k
-        roi = t['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
-                                                    do_rectify=False)
-        info = t[INFO_T](header=header, height=h, width=w, distortion_model='plumb_bob',
-                         d=np.zeros(5), k=k.reshape(-1), r=np.eye(3).reshape(-1),
-                         p=p.reshape(-1), binning_x=0, binning_y=0, roi=roi)
-        self._write(f'{ns}/camera_info', INFO_T, stamp_ns, info)
-        fix_t = t[FIX_T]
-        status = t['sensor_msgs/msg/NavSatStatus'](
-            status=t['sensor_msgs/msg/NavSatStatus'].STATUS_FIX,
-            service=t['sensor_msgs/msg/NavSatStatus'].SERVICE_GPS)
-        cov = np.diag([sigma_h_m ** 2, sigma_h_m ** 2, sigma_v_m ** 2]).reshape(-1)
-        fix = fix_t(header=header, status=status, latitude=float(lla[0]),
-                    longitude=float(lla[1]), altitude=float(lla[2]), position_covariance=cov,
-                    position_covariance_type=fix_t.COVARIANCE_TYPE_DIAGONAL_KNOWN)
-        self._write(f'{ns}/fix', FIX_T, stamp_ns, fix)
+        if intrinsics is not None:
+            k = intrinsics.K
+            p = np.zeros((3, 4))
+            p[:, :3] = k
+            roi = t['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
+                                                        do_rectify=False)
+            info = t[INFO_T](header=header, height=h, width=w, distortion_model='plumb_bob',
+                             d=np.zeros(5), k=k.reshape(-1), r=np.eye(3).reshape(-1),
+                             p=p.reshape(-1), binning_x=0, binning_y=0, roi=roi)
+            self._write(f'{ns}/camera_info', INFO_T, stamp_ns, info)
+        if lla is not None:
+            fix_t = t[FIX_T]
+            status = t['sensor_msgs/msg/NavSatStatus'](
+                status=t['sensor_msgs/msg/NavSatStatus'].STATUS_FIX,
+                service=t['sensor_msgs/msg/NavSatStatus'].SERVICE_GPS)
+            cov = np.diag([sigma_h_m ** 2, sigma_h_m ** 2, sigma_v_m ** 2]).reshape(-1)
+            fix = fix_t(header=header, status=status, latitude=float(lla[0]),
+                        longitude=float(lla[1]), altitude=float(lla[2]), position_covariance=cov,
+                        position_covariance_type=fix_t.COVARIANCE_TYPE_DIAGONAL_KNOWN)
+            self._write(f'{ns}/fix', FIX_T, stamp_ns, fix)
         if heading_rad is not None and heading_sigma_rad is not None:
-            half = 0.5 * float(heading_rad)
-            q = t['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=float(np.sin(half)),
-                                                  w=float(np.cos(half)))
+            roll, pitch = tilt_rad if tilt_rad is not None else (0.0, 0.0)
+            tilt_var = tilt_sigma_rad ** 2 if tilt_rad is not None else 1e6
+            cr, sr = np.cos(0.5 * roll), np.sin(0.5 * roll)
+            cp, sp = np.cos(0.5 * pitch), np.sin(0.5 * pitch)
+            cy, sy = np.cos(0.5 * float(heading_rad)), np.sin(0.5 * float(heading_rad))
+            q = t['geometry_msgs/msg/Quaternion'](  # of Rz(yaw) Ry(pitch) Rx(roll)
+                x=float(sr * cp * cy - cr * sp * sy), y=float(cr * sp * cy + sr * cp * sy),
+                z=float(cr * cp * sy - sr * sp * cy), w=float(cr * cp * cy + sr * sp * sy))
             zero = t['geometry_msgs/msg/Vector3'](x=0.0, y=0.0, z=0.0)
             unknown = np.zeros(9)
             unknown[0] = -1.0  # sensor_msgs/Imu: this quantity is not provided
             imu = t[IMU_T](header=self._header(stamp_ns, f'{vehicle}/base_link'), orientation=q,
-                           orientation_covariance=np.diag([1e6, 1e6, heading_sigma_rad ** 2]
-                                                          ).reshape(-1),
+                           orientation_covariance=np.diag(
+                               [tilt_var, tilt_var, heading_sigma_rad ** 2]).reshape(-1),
                            angular_velocity=zero, angular_velocity_covariance=unknown,
                            linear_acceleration=zero, linear_acceleration_covariance=unknown)
             self._write(f'{ns}/heading', IMU_T, stamp_ns, imu)
