@@ -90,7 +90,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     p.add_argument('--worlds', nargs='+', type=Path, default=[],
                    help='world folders to run as they are (e.g. a real set written by cvdsfm '
                    'export), after the presets')
-    p.add_argument('--presets', nargs='+', default=['tiny', 'small'],
+    p.add_argument('--presets', nargs='*', default=['tiny', 'small'],
                    help='synthetic world presets (default: tiny small)')
     p.add_argument('--seed', type=int, default=0, help='world seed (default 0)')
     p.add_argument('--rates', nargs='+', type=float, default=[1.0],
