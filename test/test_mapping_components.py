@@ -235,3 +235,28 @@ def test_status_message_says_what_waits():
     st = m.status()
     assert saw_waiting and st['deferred_images'] == 0
     assert 'global update' not in st['message'] and 'map pieces' in st['message']
+
+
+def test_a_measured_attitude_sets_the_tilt_of_a_prior_only_pose():
+    """Gimbal pitch and roll reach the pose placed from the priors, held at their sigma."""
+    from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
+    from cvdsfm_ros.core.mapping import prior_only as po
+    cfg = MapperConfig(measured_tilt_sigma_deg=2.0)
+    s = MapState(cfg)
+    s.geo = True
+    for measured, want_pitch, want_roll, want_sigma in ((True, 19.0, -3.0, 2.0),
+                                                        (False, cfg.ground_pitch_deg, 0.0,
+                                                         cfg.ground_tilt_sigma_deg)):
+        o = ImageObservation('a', 'car0', GROUND, 1, None, 640, 480, np.zeros((0, 2)),
+                             pitch_down_deg=19.0 if measured else None,
+                             roll_deg=-3.0 if measured else None, attitude_measured=measured)
+        img = ImageRecord(0, o, s.cameras.for_image(o))
+        img.prior = PriorObservation('a', 10.0, 5.0, 0.3,
+                                     np.diag([1.0, 1.0, np.radians(3) ** 2]),
+                                     gps_enu_m=np.array([10.0, 5.0, 1.6]),
+                                     gps_sigma_m=np.array([3.0, 3.0, 5.0]))
+        assert po.place(s, img)
+        pitch, roll = np.degrees(tilt_of_rotation(img.T_fixed[:3, :3]))
+        assert abs(pitch - want_pitch) < 0.5 and abs(roll - want_roll) < 0.5
+        assert np.degrees(pf.kind_nominal(s, img)[1]) == pytest.approx(want_sigma)
+        assert abs(np.degrees(pr.wrap(pr.camera_yaw(img.T_fixed[:3, :3]) - 0.3))) < 0.5

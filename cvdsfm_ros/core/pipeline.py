@@ -248,7 +248,9 @@ class LocalizationPipeline:
         self.mapper.add_image(ImageObservation(
             image_id=item.image_id, vehicle=item.vehicle, kind=item.kind,
             stamp_ns=item.stamp_ns, intrinsics=item.intrinsics, width_px=w, height_px=h,
-            keypoints=fi.keypoints, altitude_agl_m=item.altitude_agl_m))
+            keypoints=fi.keypoints, altitude_agl_m=item.altitude_agl_m,
+            pitch_down_deg=None if item.pitch_deg is None else -float(item.pitch_deg),
+            roll_deg=item.roll_deg, attitude_measured=item.pitch_deg is not None))
         t0 = time.perf_counter()
         if estimate is None:
             try:

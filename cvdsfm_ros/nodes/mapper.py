@@ -182,11 +182,16 @@ class MapperNode(Node):
                 if intr is not None and (intr.width_px, intr.height_px) != (
                         int(msg.image_width), int(msg.image_height)):
                     intr = None  # the calibration is of another image size
+                stamp_ns = stamp_to_ns(msg.header.stamp)
+                h = self.headings.nearest(vehicle, stamp_ns)
+                measured = h is not None and h.elevation_deg is not None  # the IMU's tilt
                 obs = ImageObservation(
                     image_id=msg.image_id, vehicle=vehicle, kind=self.kinds[vehicle],
-                    stamp_ns=stamp_to_ns(msg.header.stamp), intrinsics=intr,
+                    stamp_ns=stamp_ns, intrinsics=intr,
                     width_px=int(msg.image_width), height_px=int(msg.image_height),
-                    keypoints=kp, pitch_down_deg=self.vehicles.pitch_down_deg(vehicle))
+                    keypoints=kp, pitch_down_deg=-h.elevation_deg if measured else
+                    self.vehicles.pitch_down_deg(vehicle),
+                    roll_deg=h.roll_deg if measured else None, attitude_measured=measured)
         except (ValueError, TypeError) as e:
             problem = ('malformed', str(e))
         if problem is not None:

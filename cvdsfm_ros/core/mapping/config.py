@@ -106,6 +106,9 @@ class MapperConfig:
     aerial_pitch_deg: float = _f(90.0, 'nominal pitch below horizon, aerial (90 = nadir)',
                                  -90, 90)
     aerial_tilt_sigma_deg: float = _f(40.0, 'weak roll/pitch prior sigma, aerial', 0.1)
+    measured_tilt_sigma_deg: float = _f(2.0, 'roll/pitch prior sigma of an image whose '
+                                        'attitude was measured (gimbal or IMU), either kind',
+                                        0.1)
     gauge_sigma: float = _f(1e-4, 'sigma of the gauge priors of a local (Variant A) map', 1e-9)
     align_min_priors: int = _f(3, 'priors/GPS needed for the Sim(3) alignment (Variant A)', 3)
     align_min_spread_m: float = _f(5.0, 'RMS spread of those positions needed', 0.0)

@@ -105,10 +105,11 @@ def place_pair(s: MapState, ia: ImageRecord, ib: ImageRecord, T_b_a: np.ndarray)
     pitch_a, _, z_a, _ = pf.kind_nominal(s, ia)
     if not s.geo:
         yaw = ia.prior.yaw_rad if ia.prior is not None else 0.0
-        Ra, Ca, scale = pr.nominal_rotation(yaw, pitch_a), np.zeros(3), 1.0  # noqa: N806
+        Ra = pr.nominal_rotation(yaw, pitch_a, pf.roll_of(ia))  # noqa: N806
+        Ca, scale = np.zeros(3), 1.0  # noqa: N806
     else:
         pa, pb = ia.prior, ib.prior
-        Ra = pr.nominal_rotation(pa.yaw_rad, pitch_a)  # noqa: N806
+        Ra = pr.nominal_rotation(pa.yaw_rad, pitch_a, pf.roll_of(ia))  # noqa: N806
         Ca = pf.prior_pose(s, ia)[:3, 3]  # noqa: N806
         d = Ra @ C_b_in_a
         dxy = np.array([pb.x_m - pa.x_m, pb.y_m - pa.y_m])

@@ -92,6 +92,8 @@ def _image_json(img: ImageRecord) -> dict:
             'width': o.width_px, 'height': o.height_px,
             'altitude_agl_m': None if o.altitude_agl_m is None else float(o.altitude_agl_m),
             'pitch_down_deg': None if o.pitch_down_deg is None else float(o.pitch_down_deg),
+            'roll_deg': None if o.roll_deg is None else float(o.roll_deg),
+            'attitude_measured': bool(o.attitude_measured),
             'intrinsics': None if intr is None else
             [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
             'prior': prior_to_json(img.prior), 'state': img.state.value,
@@ -257,7 +259,8 @@ def _restore_image(s: MapState, n: int, im: dict, arr: _Arrays) -> ImageRecord:
         intr = Intrinsics(im['width'], im['height'], fx, fy, cx, cy)
     o = ImageObservation(im['id'], im['vehicle'], im['kind'], im['stamp_ns'], intr,
                          im['width'], im['height'], arr[f'kp_{n}'],
-                         im.get('altitude_agl_m'), im.get('pitch_down_deg'))
+                         im.get('altitude_agl_m'), im.get('pitch_down_deg'),
+                         im.get('roll_deg'), bool(im.get('attitude_measured', False)))
     img = ImageRecord(n, o, s.cameras.for_image(o), prior_from_json(im['id'], im['prior']),
                       ImageState(im['state']), im['n_map_matches'], im['steps_waited'],
                       int(im.get('failed_at', 0)), int(im.get('failed_reg', 0)),

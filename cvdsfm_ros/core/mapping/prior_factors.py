@@ -75,17 +75,25 @@ def kind_nominal(s: MapState, img: ImageRecord,
         above, s_above = c.ground_camera_height_m, c.ground_z_sigma_m
     if img.obs.pitch_down_deg is not None:
         pitch = np.radians(float(img.obs.pitch_down_deg))
+    if img.obs.attitude_measured:
+        tilt = np.radians(c.measured_tilt_sigma_deg)
     if terrain is None:
         return pitch, tilt, float(np.asarray(p.gps_enu_m, float)[2]), FREE_Z_SIGMA_M
     return pitch, tilt, terrain.height_m + above, float(np.hypot(s_above, terrain.sigma_m))
 
 
+def roll_of(img: ImageRecord) -> float:
+    """Return the camera's roll in radians: measured, else 0."""
+    r = img.obs.roll_deg if img.obs.attitude_measured else None
+    return 0.0 if r is None else float(np.radians(r))
+
+
 def prior_pose(s: MapState, img: ImageRecord) -> np.ndarray:
-    """Return the pose from an image's priors alone: x/y/yaw, kind's pitch, GPS/nominal z."""
+    """Return the pose from an image's priors alone: x/y/yaw, its tilt, GPS/nominal z."""
     p = img.prior
     pitch, _, z, _ = kind_nominal(s, img)
     T = np.eye(4)
-    T[:3, :3] = pr.nominal_rotation(p.yaw_rad, pitch)
+    T[:3, :3] = pr.nominal_rotation(p.yaw_rad, pitch, roll_of(img))
     T[:3, 3] = [p.x_m, p.y_m, z]
     if p.gps_enu_m is not None:
         T[2, 3] = float(np.asarray(p.gps_enu_m)[2])
@@ -95,7 +103,7 @@ def prior_pose(s: MapState, img: ImageRecord) -> np.ndarray:
 def weak_specs(s: MapState, img: ImageRecord, key: int, xy=None) -> List[FactorSpec]:
     """Kind-specific weak roll/pitch and height prior (geo frame only)."""
     pitch, tilt_sigma, z, z_sigma = kind_nominal(s, img, xy)
-    g = pr.gravity_in_camera(pitch)
+    g = pr.gravity_in_camera(pitch, roll_of(img))
     return [FactorSpec('tilt_z', (key,), {'g': g.tolist(), 'z': z, 'tilt_sigma': tilt_sigma,
                                           'z_sigma': z_sigma})]
 

@@ -44,21 +44,30 @@ def _yaw_jac(R: np.ndarray) -> np.ndarray:  # noqa: N803
     return dyaw_dh @ (-R @ skew(_A))
 
 
-def nominal_rotation(yaw_rad: float, pitch_down_rad: float) -> np.ndarray:
-    """R_map_cam of a camera with the given yaw, pitch below the horizon and no roll."""
+def _level_camera(pitch_down_rad: float, roll_rad: float) -> np.ndarray:
+    """R of the optical frame in a level frame looking along x: Ry(pitch) Rx(roll) R_link."""
     cp, sp = np.cos(pitch_down_rad), np.sin(pitch_down_rad)
-    z = np.array([cp, 0.0, -sp])
-    x = np.array([0.0, -1.0, 0.0])
-    y = np.cross(z, x)
-    R0 = np.stack([x, y, z], axis=1)
+    cr, sr = np.cos(roll_rad), np.sin(roll_rad)
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    link_optical = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    return ry @ rx @ link_optical
+
+
+def nominal_rotation(yaw_rad: float, pitch_down_rad: float, roll_rad: float = 0.0) -> np.ndarray:
+    """R_map_cam of a camera with the given yaw, pitch below the horizon and roll.
+
+    Roll turns the camera about its optical axis, as ROS's roll of its camera_link (the
+    convention of ``ground_plane.tilt_of_rotation`` and of the datasets' roll_deg).
+    """
     cy, sy = np.cos(yaw_rad), np.sin(yaw_rad)
-    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    return Rz @ R0
+    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])  # noqa: N806
+    return Rz @ _level_camera(pitch_down_rad, roll_rad)
 
 
-def gravity_in_camera(pitch_down_rad: float) -> np.ndarray:
-    """Down direction in the camera frame of a camera with that pitch and no roll."""
-    return np.array([0.0, np.cos(pitch_down_rad), np.sin(pitch_down_rad)])
+def gravity_in_camera(pitch_down_rad: float, roll_rad: float = 0.0) -> np.ndarray:
+    """Down direction in the camera frame of a camera with that pitch and roll."""
+    return _level_camera(pitch_down_rad, roll_rad).T @ np.array([0.0, 0.0, -1.0])
 
 
 def xy_yaw_error(T: np.ndarray, x0: float, y0: float, yaw0: float,  # noqa: N803

@@ -65,6 +65,10 @@ class ImageObservation:
     # The camera's pitch below the horizon on its (level) vehicle, from its mount; None: the
     # kind's nominal pitch of the config. Sets the weak tilt prior and initial orientations.
     pitch_down_deg: Optional[float] = None
+    # A measured attitude (gimbal / IMU): pitch_down_deg and roll_deg (about the optical axis)
+    # are the camera's own, held by the tilt prior at measured_tilt_sigma_deg.
+    roll_deg: Optional[float] = None
+    attitude_measured: bool = False
 
 
 @dataclass
