@@ -11,8 +11,9 @@ For each preset (``--presets``, default ``tiny small``) a synthetic world is ren
    feature_matcher queues 1000 frames per vehicle and drops the newest when full, so that every
    image of the replay is processed; cross_view_prior keeps its default queue), the world's bag
    is replayed with ``cvdsfm play --rate R``, and the graph gets until no CameraPose came for
-   ``--quiet-s`` (8 s) while the feature_matcher has nothing queued and the mapper no image
-   waiting (at most ``--settle-s``, 60 s) before it is stopped. Meanwhile
+   ``--quiet-s`` (8 s) while the feature_matcher has nothing queued, the mapper has taken in
+   every image it processed and has none waiting (at most ``--settle-s``, 60 s) before it is
+   stopped. Meanwhile
    ``cvdsfm record`` records /localization/camera_poses to MCAP; the newest CameraPose per
    image of that recording is written to ``poses_final.csv`` and scored by the project's
    evaluator (``cvdsfm_ros.core.evaluation.evaluate``), the same one ``cvdsfm run`` uses.
@@ -461,6 +462,7 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
             fm = snap.frontend
             busy = fm.get('queue_depth', 0) > 0 or \
                 fm.get('frames_processed', 0) < fm.get('frames_received', 0) or \
+                snap.mapper.get('images_received', 0) < fm.get('frames_processed', 0) or \
                 snap.mapper.get('images_waiting', 0) > 0
             if now - last >= args.quiet_s and not busy:
                 settled = f'quiet for {args.quiet_s:g} s after {now - t_end:.0f} s'

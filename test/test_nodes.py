@@ -5,6 +5,7 @@ import importlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import REPO, child_env
@@ -126,3 +127,46 @@ def test_feature_matcher_keeps_a_bounded_number_of_images():
     assert first == [False, False, False, True, False, False]
     assert [s.image_id for s in seen.snapshot()] == ['v/3', 'v/4', 'v/5']
     assert len(seen) == 3 and seen.forgotten == 3
+
+
+@pytest.mark.ros
+def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
+    """An image without a cross-view prior is placed from the fix at its stamp, even a late one."""
+    import time
+    from cvdsfm_ros.msg import ImageFeatures
+    from sensor_msgs.msg import NavSatFix
+    from cvdsfm_ros.nodes.mapper import MapperNode
+    node = MapperNode()
+    try:
+        vehicle = node.vehicles.names[0]
+        msg = ImageFeatures()
+        msg.header.stamp.sec = 1_700_000_000
+        msg.image_id, msg.vehicle = f'{vehicle}/1700000000000000000', vehicle
+        msg.image_width, msg.image_height = 640, 480
+        msg.keypoints = np.random.default_rng(0).uniform(0, 400, 200).astype(np.float32).tolist()
+        node._on_features(msg)  # no fix yet: the GPS prior can only be made later
+        deadline = time.monotonic() + 20.0
+        while msg.image_id not in node.gps_fallback and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert msg.image_id in node.gps_fallback
+        fix = NavSatFix()
+        fix.header.stamp = msg.header.stamp
+        fix.latitude, fix.longitude, fix.altitude = (node.datum.lat_deg, node.datum.lon_deg,
+                                                     node.datum.alt_m + 2.0)
+        fix.position_covariance = [9.0, 0, 0, 0, 9.0, 0, 0, 0, 25.0]
+        fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
+        fix.status.status = 0  # STATUS_FIX
+        assert node.fixes.add(vehicle, fix)
+        with node.lock:
+            node.gps_fallback[msg.image_id] = (0.0, None)  # the wait for a prior is over
+        while time.monotonic() < deadline:
+            with node.lock:
+                img = node.mapper.images.get(msg.image_id)
+                if img is not None and img.prior is not None:
+                    break
+            time.sleep(0.1)
+        assert img is not None and img.prior is not None
+        assert abs(img.prior.x_m) < 1.0 and abs(img.prior.y_m) < 1.0
+    finally:
+        node.close()
+        node.destroy_node()

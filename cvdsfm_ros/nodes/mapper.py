@@ -154,10 +154,15 @@ class MapperNode(Node):
                                f'{self.datum.lat_deg:.6f}, {self.datum.lon_deg:.6f}')
 
     # --- inputs ---------------------------------------------------------------------------
-    def _post(self, apply: Callable[[], None]) -> None:
-        """Queue an input for the step thread and wake it (callbacks never take the lock)."""
+    def _post(self, apply: Callable[[], None], wake: bool = False) -> None:
+        """Queue an input for the step thread (callbacks never take the lock).
+
+        Only a new image wakes it: a step costs about as much with one image as with a few
+        inputs more, so matches and priors wait for the next image's step (or the idle one).
+        """
         self._inbox.append(apply)
-        self._wake.set()
+        if wake:
+            self._wake.set()
 
     def _take_inputs(self) -> None:
         """Apply the queued inputs to the mapper (step thread, under the lock)."""
@@ -198,16 +203,17 @@ class MapperNode(Node):
             self.rejects.refuse('features', f'features of {msg.image_id}', problem)
             return
         fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
-        gps = None
-        if self.cfg.use_gps:
-            position, sigma = self._gps_of(vehicle, obs.stamp_ns)
-            h = self.headings.nearest(vehicle, obs.stamp_ns)
-            gps = gps_prior_observation(msg.image_id, position, sigma,
-                                        None if h is None else h.yaw_rad,
-                                        None if h is None else h.sigma_rad)
-        self._post(lambda: self._add_image(obs, fix, gps, arrived_s))
+        self._post(lambda: self._add_image(obs, fix, arrived_s), wake=True)
 
-    def _add_image(self, obs: Any, fix: Any, gps: Any, arrived_s: float) -> None:
+    def _gps_prior(self, iid: str) -> Any:
+        """Return the GPS prior of an image from the fix nearest its stamp (None: no fix)."""
+        vehicle, stamp_ns = self.vehicle_of[iid], self.stamps[iid]
+        position, sigma = self._gps_of(vehicle, stamp_ns)
+        h = self.headings.nearest(vehicle, stamp_ns)
+        return gps_prior_observation(iid, position, sigma, None if h is None else h.yaw_rad,
+                                     None if h is None else h.sigma_rad)
+
+    def _add_image(self, obs: Any, fix: Any, arrived_s: float) -> None:
         iid = obs.image_id
         if iid in self.stamps:
             self.rejects.refuse('features', f'features of {iid}',
@@ -220,8 +226,9 @@ class MapperNode(Node):
         self.dirty = True
         if fix is not None:
             self.image_fix[iid] = fix
-        if gps is not None and iid not in self.have_prior:
-            self.gps_fallback[iid] = (arrived_s + self.cfg.prior_wait_s, gps)
+        if self.cfg.use_gps and iid not in self.have_prior:
+            # the GPS prior is made when the wait is over: the fix may come after the features
+            self.gps_fallback[iid] = (arrived_s + self.cfg.prior_wait_s, None)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -292,14 +299,16 @@ class MapperNode(Node):
         self.get_logger().info('mapping parameters changed at runtime')
 
     def _step_loop(self) -> None:
-        """Take the inputs in and step when they come (a burst at a time), else periodically.
+        """Step once per new image (with what else came), and after idle_step_after_s without.
 
-        Saves run here too, between two steps: a save requested while a global update runs
-        waits for it without blocking the executor.
+        As ``cvdsfm run`` steps once per image: waking on every prior and match would run two
+        or three steps an image, each refreshing marginals (on the default world at 0.5x the
+        mapper's CPU time was 3x the offline run's). Saves run here too, between two steps: a
+        save requested while a global update runs waits for it without blocking the executor.
         """
         while not self._stop_steps.is_set():
-            if self._wake.wait(self.cfg.step_period_s) and self.cfg.step_gather_s > 0:
-                self._stop_steps.wait(self.cfg.step_gather_s)  # the rest of the burst
+            if self._wake.wait(self.cfg.idle_step_after_s) and self.cfg.step_gather_s > 0:
+                self._stop_steps.wait(self.cfg.step_gather_s)  # the image's matches
             self._wake.clear()
             if self._stop_steps.is_set():
                 break
@@ -337,6 +346,12 @@ class MapperNode(Node):
             for iid, (deadline, prior) in list(self.gps_fallback.items()):
                 if now >= deadline:
                     del self.gps_fallback[iid]
+                    prior = prior or self._gps_prior(iid)
+                    if prior is None:  # no fix near its stamp: nothing to place it with
+                        self.rejects.refuse('features', f'GPS fallback of {iid}',
+                                            ('no fix', 'no cross-view prior and no fix within '
+                                             'fix_max_age_s of the image'))
+                        continue
                     self.mapper.add_prior(prior)
                     self.dirty = True
             if not self.dirty and not self.mapper.has_idle_work():
@@ -578,9 +593,11 @@ class MapperNode(Node):
         """Return the node's own state saved with the map (JSON-able)."""
         from cvdsfm_ros.core.mapping.persistence import prior_to_json
         now = time.monotonic()
+        fallback = [(iid, deadline, p or self._gps_prior(iid))
+                    for iid, (deadline, p) in self.gps_fallback.items()]
         return {'have_prior': sorted(self.have_prior),
                 'gps_fallback': [[iid, max(0.0, deadline - now), prior_to_json(p)]
-                                 for iid, (deadline, p) in self.gps_fallback.items()]}
+                                 for iid, deadline, p in fallback if p is not None]}
 
     def _load_map(self, mapper_cls: Any) -> Dict[str, Any]:
         """Load load_dir into self.mapper; return the node state saved with it.
