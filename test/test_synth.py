@@ -416,3 +416,42 @@ def test_prefiltered_render_matches_supersampling():
         return np.abs(np.diff(img[far].mean(-1), axis=1)).mean()
 
     assert detail(out[1]) < 1.2 * detail(out[3])
+
+
+def test_fleet_world(tmp_path):
+    """Fleet worlds: a namespace, focal and start per vehicle; vehicle 0 flies as alone.
+
+    ``--ground-vehicles`` / ``--drones`` add vehicles; the first of each kind has the poses it
+    has in the one-vehicle world.
+    """
+    from rosbags.rosbag2 import Reader
+    small = ['--preset', 'tiny', '--no-progress', '--seed', str(SEED), '--set',
+             'ground_num_frames=3', '--set', 'drone_num_frames=3', '--set',
+             'satellite_m_per_px=0.5']
+    assert main(['synth', str(tmp_path / 'one'), '--no-bag', *small]) == 0
+    assert main(['synth', str(tmp_path / 'fleet'), '--ground-vehicles', '2', '--drones', '2',
+                 *small]) == 0
+    rows = read_frames(tmp_path / 'fleet')
+    vehicles = sorted({r['vehicle'] for r in rows})
+    assert vehicles == ['drone0', 'drone1', 'ground0', 'ground1'] and len(rows) == 12
+    world = json.loads((tmp_path / 'fleet' / 'world.json').read_text())
+    assert sorted(world['vehicles']) == vehicles
+    focal = {v: {r['fx_px'] for r in rows if r['vehicle'] == v} for v in vehicles}
+    assert all(len(f) == 1 for f in focal.values())
+    assert len({f.pop() for f in focal.values()}) == 4  # a camera model per vehicle
+    first = {v: min(r['stamp_ns'] for r in rows if r['vehicle'] == v) for v in vehicles}
+    last = {v: max(r['stamp_ns'] for r in rows if r['vehicle'] == v) for v in vehicles}
+    assert first['ground1'] > first['ground0'] and first['drone1'] > first['drone0']
+    assert max(first.values()) < min(last.values())  # the streams overlap in time
+    one = {r['name']: r for r in read_frames(tmp_path / 'one')}
+    for r in rows:
+        if r['vehicle'] in ('ground0', 'drone0'):
+            assert np.allclose(pose_of(r), pose_of(one[r['name']]))
+    far = [np.linalg.norm(pose_of(r)[:3, 3] - pose_of(s)[:3, 3]) for r in rows for s in rows
+           if r['vehicle'] == 'ground1' and s['vehicle'] == 'ground0'
+           and r['name'][-10:] == s['name'][-10:]]
+    assert min(far) > 1.0  # another start on the route
+    with Reader(tmp_path / 'fleet' / 'bag_mcap') as reader:
+        topics = {c.topic for c in reader.connections}
+    assert {f'/{v}/image' for v in vehicles} <= topics
+    assert {f'/{v}/fix' for v in vehicles} <= topics

@@ -20,6 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar='KEY=VALUE',
                         help='override a config field (JSON value), e.g. --set '
                              'satellite_appearance_change=0.2; repeatable')
+    parser.add_argument('--ground-vehicles', type=int, default=None, metavar='N',
+                        help='ground vehicles in the world (the preset has 1), each its own '
+                             'namespace ground0 ... with its own start and focal')
+    parser.add_argument('--drones', type=int, default=None, metavar='M',
+                        help='drones in the world (the preset has 1): drone0 ...')
     parser.add_argument('--overwrite', action='store_true', help='replace a non-empty OUT_DIR')
     parser.add_argument('--no-bag', action='store_true', help='do not write rosbag2 bags')
     parser.add_argument('--compressed', action='store_true',
@@ -54,7 +59,9 @@ def run(args: argparse.Namespace) -> int:
     from cvdsfm_ros.core.synth.scene import SceneError
     from cvdsfm_ros.core.synth.writer import OutputExistsError, generate
 
-    config = _config(args.preset, args.overrides)
+    fleet = [f'{k}={v}' for k, v in (('ground_vehicles', args.ground_vehicles),
+                                     ('drones', args.drones)) if v is not None]
+    config = _config(args.preset, fleet + args.overrides)
     t0 = time.perf_counter()
     try:
         result = generate(args.out_dir, config, seed=args.seed, preset=args.preset,

@@ -106,19 +106,48 @@ def street_route(scene: Scene) -> tuple:
     return _smooth(_densify(pts, False), False), False
 
 
+def fleet_rng(rng: np.random.Generator, kind: str, k: int) -> np.random.Generator:
+    """Return vehicle k's random generator.
+
+    The first vehicle of a kind uses the world's own (so one-vehicle worlds stay as they
+    were), the others an independent stream derived from its seed.
+    """
+    if k == 0:
+        return rng
+    seq = rng.bit_generator.seed_seq
+    return np.random.default_rng(np.random.SeedSequence(
+        entropy=seq.entropy, spawn_key=tuple(seq.spawn_key) + (7, int(kind == AERIAL), k)))
+
+
 def ground_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]:
-    """Camera poses of the car, one every ``ground_spacing_m`` along the route."""
+    """Camera poses of every ground vehicle (``ground_vehicles``), see :func:`_car`."""
+    cfg: SynthConfig = scene.config
+    out: List[CameraSample] = []
+    for k in range(cfg.ground_vehicles):
+        out += _car(scene, fleet_rng(rng, GROUND, k), k)
+    return out
+
+
+def _car(scene: Scene, rng: np.random.Generator, k: int) -> List[CameraSample]:
+    """Camera poses of car k, one every ``ground_spacing_m`` along the route.
+
+    Car k starts k / ground_vehicles of the route further on (odd cars drive a closed route
+    the other way round), ``fleet_stagger_s`` later, with a focal 8% longer per k.
+    """
     cfg: SynthConfig = scene.config
     n = cfg.ground_num_frames
     if n == 0:
         return []
     route, closed = street_route(scene)
+    if closed and k % 2 == 1:
+        route = route[::-1].copy()
     seg = np.linalg.norm(np.diff(route, axis=0, append=route[:1] if closed else route[-1:]),
                          axis=1)
     s_of = np.concatenate([[0.0], np.cumsum(seg)])
     length = s_of[-1] if closed else s_of[-2]
     pts = np.vstack([route, route[:1]]) if closed else np.vstack([route, route[-1:]])
-    s_raw = np.arange(n) * cfg.ground_spacing_m + rng.uniform(0, 1)
+    s_raw = np.arange(n) * cfg.ground_spacing_m + rng.uniform(0, 1) + \
+        length * k / max(cfg.ground_vehicles, 1)
     # Open routes ping-pong, closed ones loop.
     s = np.mod(s_raw, length) if closed else length - np.abs(np.mod(s_raw, 2 * length) - length)
     xy = np.stack([np.interp(s, s_of, pts[:, i]) for i in range(2)], axis=1)
@@ -134,18 +163,20 @@ def ground_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
     right = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
     xy = xy + right * (cfg.road_width_m / 4)
-    intr = intrinsics_of(cfg.ground_width_px, cfg.ground_height_px, cfg.ground_focal_ratio)
+    intr = intrinsics_of(cfg.ground_width_px, cfg.ground_height_px,
+                         cfg.ground_focal_ratio * (1.0 + 0.08 * k))
     jitter = math.radians(cfg.ground_attitude_jitter_deg)
     out = []
     period = 1e9 / cfg.ground_rate_hz
+    t0 = cfg.start_time_ns + round(k * cfg.fleet_stagger_s * 1e9)
     for i in range(n):
         c = scene.layout_to_enu(np.array([xy[i, 0], xy[i, 1],
                                           cfg.ground_camera_height_m + rng.normal(0, 0.03)]))
         yaw = math.atan2(tangent[i, 1], tangent[i, 0]) + scene.yaw_rad + rng.normal(0, jitter)
         pitch = math.radians(cfg.ground_pitch_deg) + rng.normal(0, jitter)
         R = look_rotation(yaw, pitch, rng.normal(0, jitter / 2))  # noqa: N806
-        out.append(CameraSample(GROUND_VEHICLE, GROUND, i,
-                                int(cfg.start_time_ns + round(i * period)), intr, _pose(R, c)))
+        out.append(CameraSample(f'ground{k}', GROUND, i, int(t0 + round(i * period)), intr,
+                                _pose(R, c)))
     return out
 
 
@@ -160,7 +191,21 @@ def _clear_altitude(scene: Scene, c_layout: np.ndarray) -> float:
 
 
 def drone_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]:
-    """Camera poses of the drone: lawnmower legs and / or an oblique orbit."""
+    """Camera poses of every drone (``drones``), see :func:`_drone`."""
+    cfg: SynthConfig = scene.config
+    out: List[CameraSample] = []
+    for k in range(cfg.drones):
+        out += _drone(scene, fleet_rng(rng, AERIAL, k), k)
+    return out
+
+
+def _drone(scene: Scene, rng: np.random.Generator, d: int) -> List[CameraSample]:
+    """Camera poses of drone d: lawnmower legs and / or an oblique orbit.
+
+    Odd drones fly their legs across the even ones' (x and y swapped), from low to high; the
+    orbit starts d / drones of a turn further on; the focal is 6% shorter per d and the
+    stream starts d x ``fleet_stagger_s`` later.
+    """
     cfg = scene.config
     n = cfg.drone_num_frames
     if n == 0:
@@ -176,35 +221,41 @@ def drone_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]:
             y = -lim + 2 * lim * k / max(legs - 1, 1)
             alt = a_max - (a_max - a_min) * k / max(legs - 1, 1)
             sign = 1.0 if k % 2 == 0 else -1.0
+            if d % 2 == 1:
+                alt = a_min + a_max - alt
             for x in np.linspace(-lim, lim, per_leg) * sign:
                 if len(poses) < n_lawn:
                     pitch = math.radians(rng.uniform(*cfg.drone_lawnmower_pitch_deg))
                     yaw = 0.0 if sign > 0 else math.pi
-                    poses.append((np.array([x, y, alt]), yaw, pitch))
+                    if d % 2 == 1:  # across the even drones' legs
+                        poses.append((np.array([y, x, alt]), yaw + math.pi / 2, pitch))
+                    else:
+                        poses.append((np.array([x, y, alt]), yaw, pitch))
     n_orbit = n - n_lawn
-    for k in range(n_orbit):
-        phi = 2 * math.pi * k / n_orbit
+    for i_orbit in range(n_orbit):
+        phi = 2 * math.pi * (i_orbit / n_orbit + d / max(cfg.drones, 1))
         pitch_deg = rng.uniform(*cfg.drone_orbit_pitch_deg)
         alt = rng.uniform(a_min, a_max) if n_orbit > 1 else (a_min + a_max) / 2
         radius = min(alt / math.tan(math.radians(-pitch_deg)),
                      ORBIT_RADIUS_SHARE * 2 * scene.half_m)
         c = np.array([radius * math.cos(phi), radius * math.sin(phi), alt])
         poses.append((c, phi + math.pi, math.radians(pitch_deg)))
-    intr = intrinsics_of(cfg.drone_width_px, cfg.drone_height_px, cfg.drone_focal_ratio)
+    intr = intrinsics_of(cfg.drone_width_px, cfg.drone_height_px,
+                         cfg.drone_focal_ratio * (1.0 - 0.06 * d))
     period = 1e9 / cfg.drone_rate_hz
-    t0 = cfg.start_time_ns + round(cfg.stream_offset_s * 1e9)
+    t0 = cfg.start_time_ns + round((cfg.stream_offset_s + d * cfg.fleet_stagger_s) * 1e9)
     out = []
     for i, (c, yaw, pitch) in enumerate(poses):
         c = c + np.array([rng.normal(0, 0.5), rng.normal(0, 0.5), rng.normal(0, 0.5)])
         c[2] = _clear_altitude(scene, c)
         R = look_rotation(yaw + scene.yaw_rad + rng.normal(0, 0.03), pitch,  # noqa: N806
                           rng.normal(0, 0.02))
-        out.append(CameraSample(DRONE_VEHICLE, AERIAL, i, int(t0 + round(i * period)), intr,
+        out.append(CameraSample(f'drone{d}', AERIAL, i, int(t0 + round(i * period)), intr,
                                 _pose(R, scene.layout_to_enu(c))))
     return out
 
 
 def all_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]:
-    """Both streams, interleaved in time order."""
+    """Every vehicle's stream, interleaved in time order."""
     samples = ground_samples(scene, rng) + drone_samples(scene, rng)
     return sorted(samples, key=lambda s: (s.stamp_ns, s.vehicle))

@@ -52,6 +52,13 @@ class SynthConfig:
     footprint_anisotropy: float = _f(0.7, 'exponent of 1/cos(incidence) in the texture '
                                      'filter width (1 = no aliasing, 0 = sharpest)', 0.0, 1.0)
     camera_shadows: bool = _f(False, 'cast sun shadows in the camera images too')
+    # --- fleet
+    ground_vehicles: int = _f(1, 'ground vehicles (ground0, ground1, ...), each on the route '
+                                 'from its own start, with its own focal', 0, 64)
+    drones: int = _f(1, 'drones (drone0, drone1, ...), each with its own legs, orbit phase and '
+                        'focal', 0, 64)
+    fleet_stagger_s: float = _f(0.7, 'start of vehicle k\'s stream after vehicle 0\'s of its '
+                                     'kind: k times this', 0.0, 3600.0)
     # --- ground vehicle
     ground_num_frames: int = _f(100, 'images of the ground vehicle', 0, 100000)
     ground_spacing_m: float = _f(2.5, 'distance driven between two ground images', 0.2, 50.0)
