@@ -241,13 +241,13 @@ class MapperNodeConfig:
                              min=0.0, max=600.0)
     fix_max_age_s: float = _f(0.6, 'a fix this close in time to an image is its GPS',
                               min=0.0, max=60.0)
-    step_gather_s: float = _f(0.03, 'after an image\'s features arrive, wait this long for its '
-                              'matches before the step that registers it', min=0.0, max=5.0,
-                              read_only=True)
-    idle_step_after_s: float = _f(1.0, 'a step without a new image (priors, matches and GPS '
-                                  'fallbacks taken in, deferred updates flushed, marginals '
-                                  'refreshed) runs after this long without one', min=0.01,
-                                  max=60.0, read_only=True)
+    step_gather_s: float = _f(0.03, 'after the first input of a burst (an image\'s features '
+                              'and its matches), wait this long for the rest before a step',
+                              min=0.0, max=5.0, read_only=True)
+    idle_step_after_s: float = _f(0.2, 'a step without new input (deferred updates flushed, held '
+                                  'variables relinearized, marginals refreshed, GPS fallbacks '
+                                  'due) runs after this long without one', min=0.01, max=60.0,
+                                  read_only=True)
 
 
 @dataclass(frozen=True)

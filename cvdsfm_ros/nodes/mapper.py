@@ -154,15 +154,10 @@ class MapperNode(Node):
                                f'{self.datum.lat_deg:.6f}, {self.datum.lon_deg:.6f}')
 
     # --- inputs ---------------------------------------------------------------------------
-    def _post(self, apply: Callable[[], None], wake: bool = False) -> None:
-        """Queue an input for the step thread (callbacks never take the lock).
-
-        Only a new image wakes it: a step costs about as much with one image as with a few
-        inputs more, so matches and priors wait for the next image's step (or the idle one).
-        """
+    def _post(self, apply: Callable[[], None]) -> None:
+        """Queue an input for the step thread and wake it (callbacks never take the lock)."""
         self._inbox.append(apply)
-        if wake:
-            self._wake.set()
+        self._wake.set()
 
     def _take_inputs(self) -> None:
         """Apply the queued inputs to the mapper (step thread, under the lock)."""
@@ -203,7 +198,7 @@ class MapperNode(Node):
             self.rejects.refuse('features', f'features of {msg.image_id}', problem)
             return
         fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
-        self._post(lambda: self._add_image(obs, fix, arrived_s), wake=True)
+        self._post(lambda: self._add_image(obs, fix, arrived_s))
 
     def _gps_prior(self, iid: str) -> Any:
         """Return the GPS prior of an image from the fix nearest its stamp (None: no fix)."""
@@ -299,16 +294,14 @@ class MapperNode(Node):
         self.get_logger().info('mapping parameters changed at runtime')
 
     def _step_loop(self) -> None:
-        """Step once per new image (with what else came), and after idle_step_after_s without.
+        """Step when inputs come (a burst at a time), and after idle_step_after_s without.
 
-        As ``cvdsfm run`` steps once per image: waking on every prior and match would run two
-        or three steps an image, each refreshing marginals (on the default world at 0.5x the
-        mapper's CPU time was 3x the offline run's). Saves run here too, between two steps: a
-        save requested while a global update runs waits for it without blocking the executor.
+        Saves run here too, between two steps: a save requested while a global update runs
+        waits for it without blocking the executor.
         """
         while not self._stop_steps.is_set():
             if self._wake.wait(self.cfg.idle_step_after_s) and self.cfg.step_gather_s > 0:
-                self._stop_steps.wait(self.cfg.step_gather_s)  # the image's matches
+                self._stop_steps.wait(self.cfg.step_gather_s)  # the rest of the burst
             self._wake.clear()
             if self._stop_steps.is_set():
                 break
