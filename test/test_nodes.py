@@ -170,3 +170,42 @@ def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
     finally:
         node.close()
         node.destroy_node()
+
+
+@pytest.mark.ros
+def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_context):
+    """An instance serving ground0 pairs its images with drone0's, known from features only."""
+    from pathlib import Path
+
+    from rclpy.parameter import Parameter
+    from cvdsfm_ros.msg import ImageFeatures
+    from cvdsfm_ros.nodes.feature_matcher import FeatureMatcher
+    lund = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'opensfm_lund'
+    if not (lund / 'images').is_dir():
+        pytest.skip(f'real images not available ({lund} is absent: it ships beside the '
+                    'project checkout)')
+    from cvdsfm_ros.core.features.imageio import read_image
+    paths = sorted((lund / 'images').iterdir())[:2]
+    node = FeatureMatcher(parameter_overrides=[
+        Parameter('preset', value='sift+nn'), Parameter('serve_vehicles', value=['ground0'])])
+    try:
+        assert node.served == {'ground0'} and node.front is not None
+        other = node.front.image('drone0/1', 'drone0', 'aerial', read_image(paths[0]), None,
+                                 None, None)
+        msg = node._features_msg(ImageFeatures().header, other)
+        msg.image_id = 'drone0/1'
+        node._on_other_features(msg)
+        (kept,) = node.seen.snapshot()
+        assert kept.image_id == 'drone0/1' and kept.vehicle == 'drone0'
+        assert np.array_equal(kept.features.descriptors, other.features.descriptors)
+        assert np.array_equal(kept.features.keypoints, other.features.keypoints)
+        mine = node.front.image('ground0/2', 'ground0', 'ground', read_image(paths[1]), None,
+                                None, None)
+        (pair,) = node.front.match(mine, node.seen.snapshot())
+        assert pair.other == 'drone0/1' and pair.verification.num_inliers >= 15
+        msg.vehicle = 'ground0'  # its own vehicle's features are its own business
+        node._on_other_features(msg)
+        assert len(node.seen) == 1
+    finally:
+        node.close()
+        node.destroy_node()

@@ -182,11 +182,13 @@ def vehicle_topic(vehicle: str, name: str) -> str:
 
 def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: Any,
                               on_info: Callable[[str, Any], None],
-                              on_image: Optional[Callable[[str, Any], None]] = None) -> None:
+                              on_image: Optional[Callable[[str, Any], None]] = None,
+                              image_vehicles: Optional[Any] = None) -> None:
     """Subscribe to every vehicle's fix, heading, camera info (and images when ``on_image``).
 
     Images are raw ``<image_topic>`` or ``<image_topic>/compressed`` with
-    ``vehicles.compressed``; the heading topic only when ``vehicles.heading_topic`` is set.
+    ``vehicles.compressed``, of ``image_vehicles`` only when given; the heading topic only when
+    ``vehicles.heading_topic`` is set.
     """
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
     for vehicle in vehicles.names:
@@ -195,7 +197,7 @@ def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: A
             node.create_subscription(msg_type, vehicle_topic(v, name),
                                      lambda m: callback(v, m), qos)
 
-        if on_image is not None:
+        if on_image is not None and (image_vehicles is None or vehicle in image_vehicles):
             if vehicles.compressed:
                 sub(CompressedImage, vehicles.image_topic + '/compressed', on_image,
                     qos=SENSOR_QOS)

@@ -180,6 +180,11 @@ class FeatureMatcherNodeConfig:
     status_period_s: float = _f(1.0, 'status publishing period', min=0.05, max=60.0)
     max_kept_images: int = _f(500, 'earlier images kept for pair selection (the oldest are '
                               'forgotten)', min=1, max=1000000)
+    serve_vehicles: Tuple[str, ...] = _f((), 'the vehicles whose images this instance extracts '
+                                         'and matches (empty: all of vehicles.names); the other '
+                                         'vehicles\' images are matched through their features, '
+                                         'which their own instances publish on features_topic',
+                                         read_only=True)
 
 
 @dataclass(frozen=True)

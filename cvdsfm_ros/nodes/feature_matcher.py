@@ -58,8 +58,8 @@ class _SeenImages:
 class FeatureMatcher(Node):
     """Extract, select pairs, match, verify, publish."""
 
-    def __init__(self) -> None:
-        super().__init__('feature_matcher')
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__('feature_matcher', **node_options)
         self.cfg = declare_config(self, FeatureMatcherNodeConfig)
         self.vehicles = declare_config(self, VehiclesConfig, 'vehicles.')
         self.datum = declare_config(self, DatumConfig, 'datum.')
@@ -81,6 +81,10 @@ class FeatureMatcher(Node):
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.kinds = self.vehicles.kind_of()
+        self.served = set(self.cfg.serve_vehicles or self.vehicles.names)
+        unknown = sorted(self.served - set(self.vehicles.names))
+        if unknown:
+            raise ConfigError(f'serve_vehicles: {", ".join(unknown)} not in vehicles.names')
         try:
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
             from cvdsfm_ros.core.features.config import PairConfig
@@ -111,7 +115,11 @@ class FeatureMatcher(Node):
 
     def _subscribe(self) -> None:
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
-                                  self._on_image)
+                                  self._on_image, self.served)
+        if self.served != set(self.vehicles.names):  # the others' images come as features
+            from cvdsfm_ros.msg import ImageFeatures
+            self.create_subscription(ImageFeatures, self.cfg.features_topic,
+                                     self._on_other_features, RELIABLE_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -119,6 +127,46 @@ class FeatureMatcher(Node):
     def _on_image(self, vehicle: str, msg: Any) -> None:
         if self.pipeline is not None and self.inputs.admit_image(vehicle, msg):
             self.worker.put((vehicle, msg), vehicle)
+
+    def _on_other_features(self, msg: Any) -> None:
+        """Keep another instance's image (its features) as a pair candidate of ours."""
+        vehicle = msg.vehicle
+        if vehicle in self.served or self.front is None:
+            return
+        try:
+            fi = self._front_image(msg)
+        except (ValueError, TypeError) as e:
+            self.rejects.refuse('features', f'features of {msg.image_id}', ('malformed', str(e)))
+            return
+        if fi is None:
+            return
+        with self.lock:
+            self.seen.add(fi)
+
+    def _front_image(self, msg: Any) -> Any:
+        """Return the FrontImage of an ImageFeatures message (None: another preset's)."""
+        from cvdsfm_ros.core.features.frontend import FrontImage, view_direction
+        from cvdsfm_ros.core.features.types import Features
+        if msg.extractor != self.cfg.preset or msg.vehicle not in self.kinds:
+            self.rejects.refuse('features', f'features of {msg.image_id}',
+                                ('other preset or vehicle', f'{msg.extractor} of {msg.vehicle}'))
+            return None
+        kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2)
+        desc = np.frombuffer(msg.descriptors, np.dtype(msg.descriptor_dtype)).reshape(
+            len(kp), int(msg.descriptor_dim))
+        scores = np.frombuffer(msg.scores, np.float32)
+        feats = Features(kp, scores, desc, (int(msg.image_width), int(msg.image_height)),
+                         msg.extractor)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        kind = self.kinds[msg.vehicle]
+        fix = self.fixes.nearest(msg.vehicle, stamp_ns, self.vehicles.heading_max_age_s) or \
+            self.fixes.latest(msg.vehicle)
+        heading = self.headings.nearest(msg.vehicle, stamp_ns)
+        intr = self.inputs.intrinsics.get(msg.vehicle)
+        return FrontImage(msg.image_id, msg.vehicle, kind, feats,
+                          intr.K if intr is not None else None,
+                          None if fix is None else fix.enu_m,
+                          view_direction(kind, None if heading is None else heading.yaw_rad))
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg = item
