@@ -193,6 +193,7 @@ def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_co
         other = node.front.image('drone0/1', 'drone0', 'aerial', read_image(paths[0]), None,
                                  None, None)
         msg = node._features_msg(ImageFeatures().header, other)
+        assert msg.descriptor_dtype == 'uint8'  # SIFT's integer values, 4x fewer bytes
         msg.image_id = 'drone0/1'
         node._on_other_features(msg)
         (kept,) = node.seen.snapshot()

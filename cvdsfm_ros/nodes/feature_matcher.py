@@ -28,6 +28,19 @@ from cvdsfm_ros.nodes.worker import BoundedWorker
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
 
 
+def wire_descriptors(descriptors: np.ndarray) -> np.ndarray:
+    """Return descriptors as they go on the wire: uint8 when that is lossless, else as given.
+
+    OpenCV's SIFT descriptors are integers 0-255 held as float32: as uint8 they are a quarter
+    of the bytes (1300 keypoints: 666 -> 166 KB of descriptors per image), exactly.
+    """
+    d = np.ascontiguousarray(descriptors)
+    if d.dtype == np.float32 and d.size and d.min() >= 0.0 and d.max() <= 255.0 and \
+            np.array_equal(d, np.round(d)):
+        return d.astype(np.uint8)
+    return d
+
+
 class _SeenImages:
     """The earlier images candidate for pairs: at most ``capacity``, the oldest forgotten first.
 
@@ -153,7 +166,7 @@ class FeatureMatcher(Node):
             return None
         kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2)
         desc = np.frombuffer(msg.descriptors, np.dtype(msg.descriptor_dtype)).reshape(
-            len(kp), int(msg.descriptor_dim))
+            len(kp), int(msg.descriptor_dim)).astype(np.float32)
         scores = np.frombuffer(msg.scores, np.float32)
         feats = Features(kp, scores, desc, (int(msg.image_width), int(msg.image_height)),
                          msg.extractor)
@@ -235,7 +248,7 @@ class FeatureMatcher(Node):
         out.image_width, out.image_height = (int(v) for v in feats.image_size)
         out.keypoints = np.asarray(fi.keypoints, np.float32).reshape(-1).tolist()
         out.scores = np.asarray(feats.scores, np.float32).tolist()
-        desc = np.ascontiguousarray(feats.descriptors)
+        desc = wire_descriptors(feats.descriptors)
         out.descriptor_dim = int(desc.shape[1]) if desc.ndim == 2 else 0
         out.descriptor_dtype = str(desc.dtype)
         out.descriptors = desc.tobytes()
