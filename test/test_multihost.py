@@ -36,6 +36,8 @@ def hosts():
     """Create two namespaces joined by a veth pair; yield (names, addresses); remove them."""
     if shutil.which('ip') is None:
         pytest.skip('the ip command (iproute2) is not installed')
+    if os.geteuid() != 0:
+        pytest.skip('network namespaces need root (CAP_NET_ADMIN)')
     tag = f'{os.getpid() % 100000}'
     names = (f'cvdsfm_veh_{tag}', f'cvdsfm_sta_{tag}')
     octet = 10 + os.getpid() % 200
@@ -56,7 +58,9 @@ def hosts():
                       ('-n', n, 'link', 'set', v, 'up'), ('-n', n, 'link', 'set', 'lo', 'up')]
         for s in steps:
             r = _ip(*s)
-            assert r.returncode == 0, f'ip {" ".join(s)}: {r.stderr}'
+            if r.returncode != 0:
+                pytest.skip(f'cannot set up the veth pair (ip {" ".join(s)}: '
+                            f'{r.stderr.strip()})')
         yield names, addrs
     finally:
         for n in made:
