@@ -43,6 +43,7 @@ def hosts():
     octet = 10 + os.getpid() % 200
     addrs = (f'10.231.{octet}.1', f'10.231.{octet}.2')
     made = []
+    veth = (f'cvv{tag}', f'cvs{tag}')
     try:
         for n in names:
             r = _ip('netns', 'add', n)
@@ -50,7 +51,6 @@ def hosts():
                 pytest.skip(f'cannot create a network namespace ({r.stderr.strip()}): needs '
                             'root / CAP_NET_ADMIN')
             made.append(n)
-        veth = (f'cvv{tag}', f'cvs{tag}')
         steps = [('link', 'add', veth[0], 'type', 'veth', 'peer', 'name', veth[1])]
         for n, v, a in zip(names, veth, addrs):
             steps += [('link', 'set', v, 'netns', n),
@@ -64,7 +64,8 @@ def hosts():
         yield names, addrs
     finally:
         for n in made:
-            _ip('netns', 'delete', n)
+            _ip('netns', 'delete', n)  # with the veth ends moved into it
+        _ip('link', 'delete', veth[0])  # one left behind by a failed set-up
 
 
 def _env(peer: str) -> dict:
