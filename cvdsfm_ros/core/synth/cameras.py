@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import List
+from typing import Callable, List
 
 import numpy as np
 
@@ -119,13 +119,19 @@ def fleet_rng(rng: np.random.Generator, kind: str, k: int) -> np.random.Generato
         entropy=seq.entropy, spawn_key=tuple(seq.spawn_key) + (7, int(kind == AERIAL), k)))
 
 
+def _fleet(scene: Scene, rng: np.random.Generator, kind: str, count: int,
+           one: Callable[[Scene, np.random.Generator, int], List[CameraSample]]
+           ) -> List[CameraSample]:
+    """Camera poses of ``count`` vehicles of a kind, vehicle k made by ``one(scene, rng, k)``."""
+    out: List[CameraSample] = []
+    for k in range(count):
+        out += one(scene, fleet_rng(rng, kind, k), k)
+    return out
+
+
 def ground_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]:
     """Camera poses of every ground vehicle (``ground_vehicles``), see :func:`_car`."""
-    cfg: SynthConfig = scene.config
-    out: List[CameraSample] = []
-    for k in range(cfg.ground_vehicles):
-        out += _car(scene, fleet_rng(rng, GROUND, k), k)
-    return out
+    return _fleet(scene, rng, GROUND, scene.config.ground_vehicles, _car)
 
 
 def _car(scene: Scene, rng: np.random.Generator, k: int) -> List[CameraSample]:
@@ -192,11 +198,7 @@ def _clear_altitude(scene: Scene, c_layout: np.ndarray) -> float:
 
 def drone_samples(scene: Scene, rng: np.random.Generator) -> List[CameraSample]:
     """Camera poses of every drone (``drones``), see :func:`_drone`."""
-    cfg: SynthConfig = scene.config
-    out: List[CameraSample] = []
-    for k in range(cfg.drones):
-        out += _drone(scene, fleet_rng(rng, AERIAL, k), k)
-    return out
+    return _fleet(scene, rng, AERIAL, scene.config.drones, _drone)
 
 
 def _drone(scene: Scene, rng: np.random.Generator, d: int) -> List[CameraSample]:
