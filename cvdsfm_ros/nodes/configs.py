@@ -226,6 +226,11 @@ class MapperNodeConfig:
                            'scaled up to the gate (0: at once; waiting trades measurements, '
                            'which a newer image may overtake, for accuracy)',
                            min=0.0, max=600.0)
+    nav_order_wait_s: float = _f(3.0, 'a localized image waits on the nav topics at most this '
+                                 'long (from the arrival of the older one) for older images of '
+                                 'its vehicle that have no pose yet, so that they go out first '
+                                 'instead of late (0: at once, older ones may then be dropped '
+                                 'as late)', min=0.0, max=600.0)
     odom_max_gap_s: float = _f(0.1, 'largest time between an image and the odometry used for '
                                'its map -> odom', min=0.0, max=10.0)
     earth_frame: str = _f('earth', 'frame id of the ECEF frame for the static datum TF')

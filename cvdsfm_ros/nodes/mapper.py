@@ -87,6 +87,8 @@ class MapperNode(Node):
         self.stamps: Dict[str, int] = {}
         self.vehicle_of: Dict[str, str] = {}
         self.nav_gate = NavGate()
+        self._unposed: Dict[str, float] = {}  # images without a pose yet: arrival (monotonic)
+        self._order_held: set = set()  # posed, waiting on the nav topics for older ones
         self.latency = Latency()
         self.image_fix: Dict[str, Any] = {}  # each image's GNSS fix, for the nav gate
         self.odom = OdomBuffer()
@@ -217,6 +219,7 @@ class MapperNode(Node):
         self.stamps[iid] = obs.stamp_ns
         self.vehicle_of[iid] = obs.vehicle
         self.latency.arrived(iid, obs.stamp_ns, arrived_s)
+        self._unposed[iid] = arrived_s
         self.mapper.add_image(obs)
         self.dirty = True
         if fix is not None:
@@ -348,7 +351,20 @@ class MapperNode(Node):
                     self.mapper.add_prior(prior)
                     self.dirty = True
             if not self.dirty and not self.mapper.has_idle_work():
-                return  # idle, nothing deferred to flush or relinearize
+                # idle, nothing deferred to flush or relinearize: only the nav topics' held
+                # images may be due (their older ones' wait is over)
+                if not self._order_held:
+                    return
+                poses, changed = self.mapper.poses(with_covariance=False), {}
+            else:
+                poses = None
+        if poses is not None:
+            try:
+                self._publish_poses(poses, changed)
+            except Exception as e:  # noqa: BLE001 - the node never dies on data
+                self.errors.record(e, 'publishing poses')
+            return
+        with self.lock:
             self.dirty = False
             try:
                 res = self.mapper.step()
@@ -404,7 +420,8 @@ class MapperNode(Node):
             msg.pose.covariance = ros_covariance(p.cov6)
             msg.num_observations = int(p.num_observations)
             self.camera_pose_pub.publish(msg)
-        new = self.nav_gate.take([(self.stamps[i], i, self.vehicle_of.get(i, '')) for i in ids
+        new = self.nav_gate.take([(self.stamps[i], i, self.vehicle_of.get(i, ''))
+                                  for i in self._in_order(ids, poses)
                                   if self.vehicle_of.get(i) in self.pose_pubs],
                                  lambda i: i in poses and self._fix_inflation(i, poses[i]) == 1.0,
                                  time.monotonic(), self.cfg.nav_hold_s)
@@ -412,7 +429,11 @@ class MapperNode(Node):
         for ns, iid, vehicle in new:
             if iid not in poses:
                 continue
-            tf = self._publish_nav(vehicle, ns, poses[iid])
+            p = poses[iid]
+            if p.cov6 is None:  # held on the nav topics since its last change: its marginal now
+                with self.lock:
+                    p = self.mapper.pose(iid) or p
+            tf = self._publish_nav(vehicle, ns, p)
             if tf is not None:
                 tfs.append(tf)
         if tfs and self.tf_pub is not None:
@@ -420,6 +441,30 @@ class MapperNode(Node):
             self.tf_pub.publish(TFMessage(transforms=tfs))
         for vehicle in sorted({self.vehicle_of.get(i) for i in ids} & set(self.path_pubs)):
             self._publish_path(vehicle, poses)
+
+    def _in_order(self, ids: List[str], poses: Dict[str, Any]) -> List[str]:
+        """Return the posed images the nav topics may take now, holding the rest.
+
+        An image waits while an older image of its vehicle has no pose yet, for at most
+        nav_order_wait_s from that one's arrival: the nav topics take each vehicle's images in
+        stamp order, so one that went out first would make the older one late (dropped).
+        """
+        now = time.monotonic()
+        for iid in [i for i in self._unposed if i in poses or
+                    now - self._unposed[i] > self.cfg.nav_order_wait_s]:
+            del self._unposed[iid]
+        oldest: Dict[str, int] = {}
+        for iid in self._unposed:
+            v = self.vehicle_of.get(iid, '')
+            oldest[v] = min(oldest.get(v, self.stamps[iid]), self.stamps[iid])
+        out, held = [], set()
+        for iid in dict.fromkeys(list(ids) + sorted(self._order_held)):
+            if iid not in poses:
+                continue
+            v = self.vehicle_of.get(iid, '')
+            (held.add if v in oldest and self.stamps[iid] > oldest[v] else out.append)(iid)
+        self._order_held = held
+        return out
 
     def _fix_inflation(self, iid: str, p: Any) -> float:
         """Return the factor (>= 1) the pose covariance needs to agree with the image's fix.
