@@ -210,3 +210,27 @@ def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_co
     finally:
         node.close()
         node.destroy_node()
+
+
+@pytest.mark.ros
+def test_nav_topics_hold_an_image_for_an_older_one_without_a_pose(ros_context):
+    """A newer image waits for an older unposed one of its vehicle, not past the wait."""
+    import time
+    from cvdsfm_ros.nodes.mapper import MapperNode
+    node = MapperNode()
+    try:
+        now = time.monotonic()
+        for iid, ns, v in (('a', 1, 'ground0'), ('b', 2, 'ground0'), ('c', 3, 'drone0')):
+            node.stamps[iid], node.vehicle_of[iid] = ns, v
+        node._unposed = {'a': now}
+        poses = {'b': object(), 'c': object()}
+        assert node._in_order(['b', 'c'], poses) == ['c']  # b waits for a; c is another's
+        assert node._order_held == {'b'}
+        node._unposed = {'a': now - node.cfg.nav_order_wait_s - 1.0}  # a's wait is over
+        assert node._in_order([], poses) == ['b'] and not node._order_held
+        node._unposed, node._order_held = {'a': now}, {'b'}
+        poses['a'] = object()  # a posed: both go, in the order the gate sorts them
+        assert sorted(node._in_order(['a'], poses)) == ['a', 'b']
+    finally:
+        node.close()
+        node.destroy_node()
