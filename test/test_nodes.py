@@ -207,6 +207,13 @@ def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_co
         msg.vehicle = 'ground0'  # its own vehicle's features are its own business
         node._on_other_features(msg)
         assert len(node.seen) == 1
+        # a bird's-eye view's keypoints follow the image's own, without descriptors here
+        msg.vehicle, msg.image_id = 'drone0', 'drone0/3'
+        msg.keypoints = list(msg.keypoints) + [5.0, 6.0] * 10
+        node._on_other_features(msg)
+        kept = node.seen.snapshot()[-1]
+        assert kept.image_id == 'drone0/3' and len(node.seen) == 2
+        assert np.array_equal(kept.features.keypoints, other.features.keypoints)
     finally:
         node.close()
         node.destroy_node()

@@ -164,10 +164,12 @@ class FeatureMatcher(Node):
             self.rejects.refuse('features', f'features of {msg.image_id}',
                                 ('other preset or vehicle', f'{msg.extractor} of {msg.vehicle}'))
             return None
-        kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2)
-        desc = np.frombuffer(msg.descriptors, np.dtype(msg.descriptor_dtype)).reshape(
-            len(kp), int(msg.descriptor_dim)).astype(np.float32)
         scores = np.frombuffer(msg.scores, np.float32)
+        # the image's own keypoints come first; its bird's-eye view's follow, without
+        # descriptors here (the view is matched by the instance that has the image)
+        kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2)[:len(scores)]
+        desc = np.frombuffer(msg.descriptors, np.dtype(msg.descriptor_dtype)).reshape(
+            len(scores), int(msg.descriptor_dim)).astype(np.float32)
         feats = Features(kp, scores, desc, (int(msg.image_width), int(msg.image_height)),
                          msg.extractor)
         stamp_ns = stamp_to_ns(msg.header.stamp)

@@ -330,7 +330,6 @@ class MapperNode(Node):
         except Exception as e:  # noqa: BLE001 - the node never dies on data
             st = {'state': 'degraded', 'message': f'status unavailable: {e}'}
         st['gps_fallbacks_waiting'] = len(self.gps_fallback)
-        st['inputs_queued'] = len(self._inbox)
         self._status = st
 
     def _step(self) -> None:
@@ -353,9 +352,12 @@ class MapperNode(Node):
             if not self.dirty and not self.mapper.has_idle_work():
                 # idle, nothing deferred to flush or relinearize: only the nav topics' held
                 # images may be due (their older ones' wait is over)
-                if not self._order_held:
+                poses = {i: self.mapper.pose(i, with_covariance=False)
+                         for i in self._order_held}
+                poses = {i: p for i, p in poses.items() if p is not None}
+                if not poses:
                     return
-                poses, changed = self.mapper.poses(with_covariance=False), {}
+                changed = {}
             else:
                 poses = None
         if poses is not None:
