@@ -661,6 +661,60 @@ def test_deferred_global_updates_match_plain_isam2():
         assert np.allclose(j, m, rtol=1e-6, atol=1e-9 * np.abs(m).max())
 
 
+def test_joint_marginals_between_passes_err_on_the_large_side():
+    """The marginal pass runs once the map grew by a fraction, not at every update.
+
+    Between passes a pose's covariance is the last pass's or its deferred one carried over,
+    never smaller than iSAM2's own marginal.
+    """
+    prob = make_problem(n_ground=45, n_aerial=12, n_points=3000, seed=3)
+    m = Mapper(MapperConfig(global_update_fraction=0.1, joint_marginals_growth=0.5,
+                            joint_marginals_every_update_max_poses=0))
+    g = m.graph
+    ratios = []
+
+    def check(res: StepResult) -> None:
+        for i, r in res.changed.items():
+            key = m.images[i].key
+            if r.mode != 'registered' or g.is_deferred(key) or r.cov6 is None:
+                continue
+            exact = ga.pose_cov_to_ros(g.marginal(key), r.T_map_cam[:3, :3])
+            ratios.append(np.trace(r.cov6[:3, :3]) / np.trace(exact[:3, :3]))
+
+    feed(m, prob, on_step=check)
+    st = m.status()
+    assert st['registered'] >= 0.9 * len(prob.images)
+    passes = m.state.covs.num_dense_passes
+    # 1.5x growth from a handful of poses to ~57: about seven passes, far fewer than updates
+    assert 2 <= passes < 0.6 * st['global_updates'], (passes, st['global_updates'])
+    ratios = np.array(ratios)
+    assert len(ratios) > 100
+    assert np.mean(ratios >= 0.98) >= 0.95, np.sort(ratios)[:10]
+    assert np.median(ratios) < 2.0
+
+
+def test_steps_with_new_input_do_not_relinearize_everything(monkeypatch):
+    """A step that placed nothing relinearizes everything (settle) only when idle.
+
+    With new input it does so at most once per global-update interval.
+    """
+    from cvdsfm_ros.core.mapping.graph import Graph
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=1500, seed=4)
+    m = Mapper(MapperConfig(global_update_fraction=0.25))
+    feed(m, prob, final_steps=1)
+    calls = []
+    real = Graph.settle
+    monkeypatch.setattr(Graph, 'settle', lambda self, n: calls.append(n) or real(self, n))
+    lonely = ImageObservation('lonely', 'car0', GROUND, 10 ** 12, None, W, H,
+                              np.random.default_rng(0).uniform(0, W, (50, 2)))
+    assert m.add_image(lonely)  # no matches: it cannot register
+    res = m.step()
+    assert not res.registered and calls == []
+    m.step()  # nothing new: idle
+    assert len(calls) == 1
+    assert not m.has_idle_work()
+
+
 def test_setting_overrides_are_typed_and_checked(capsys):
     """``--set SECTION.FIELD=VALUE`` values are read as YAML and validated per field."""
     from cvdsfm_ros.cli import main

@@ -31,9 +31,12 @@ def landmark_key(lm: int) -> int:
     return gtsam.symbol('l', lm)
 
 
+_POSE_CHR = ord('x')
+
+
 def is_pose_key(key: int) -> bool:
-    """Whether a key is a pose (symbol 'x')."""
-    return gtsam.Symbol(key).chr() == ord('x')
+    """Whether a key is a pose (symbol 'x': GTSAM keeps a symbol's character in the top byte)."""
+    return (int(key) >> 56) == _POSE_CHR
 
 
 def key_groups(groups: Dict[int, int]):

@@ -60,6 +60,8 @@ class Mapper:
         self.pending_matches: List[Tuple[Hashable, Hashable, np.ndarray]] = []
         self.last_update_s = 0.0
         self._reported: Dict[Hashable, np.ndarray] = {}
+        self._new_input = False  # an image, prior or matches came since the last step
+        self._settled_at = 0  # registrations at the last idle step
         # Unexpected exceptions in step(), per kind (type and where): never on clean data.
         self.errors: Dict[str, int] = {}
         self.last_error = ''
@@ -94,11 +96,13 @@ class Mapper:
             img.prior = self.pending_priors.pop(o.image_id)
             pf.terrain_sample(s, img)
         self._flush_matches()
+        self._new_input = True
         return True
 
     def set_camera_matrix(self, vehicle: str, K: np.ndarray) -> None:  # noqa: N803
         """Use a new camera matrix for a vehicle; factors are rebuilt with it if any exist."""
         cameras.set_camera_matrix(self.state, vehicle, K)
+        self._new_input = True
 
     def add_prior(self, p: PriorObservation) -> bool:
         """Add (or replace) the prior of an image; the image may arrive later."""
@@ -113,6 +117,7 @@ class Mapper:
             LOG.info('prior of %s: confidence %.2f too low; ignored', p.image_id, p.confidence)
             return False
         p.covariance = 0.5 * (cov + cov.T)
+        self._new_input = True
         img = s.images.get(p.image_id)
         if img is None:
             self.pending_priors[p.image_id] = p
@@ -141,6 +146,7 @@ class Mapper:
             return False
         self.pending_matches.append((a, b, idx))
         self._flush_matches()
+        self._new_input = True
         return True
 
     def _flush_matches(self) -> None:
@@ -160,6 +166,11 @@ class Mapper:
     def step(self) -> StepResult:
         """Register what can be registered, place prior-only images, optimize.
 
+        A step that placed nothing is idle: it flushes the deferred factors and relinearizes
+        what was held (a full iSAM2 pass in a large map). While inputs keep coming, such a
+        step relinearizes at most once per global-update interval (``global_update_fraction``
+        of the registered images since the last time), so a stream of images that do not
+        register yet does not pay for one each.
         A phase that raises an unexpected exception is logged with its traceback and
         counted (:attr:`errors`, the status); the step goes on with the next phase.
         """
@@ -167,10 +178,15 @@ class Mapper:
         res = StepResult()
         s = self.state
         s.steps += 1
+        new_input, self._new_input = self._new_input, False
         self._guarded(self._sync_cameras)
         self._guarded(self._register, res)
         self._guarded(po.place_waiting, s, res)
-        idle = not (res.registered or res.prior_only)
+        idle = not (res.registered or res.prior_only) and (
+            not new_input or s.num_registrations - self._settled_at >=
+            max(1.0, s.cfg.global_update_fraction * s.num_registrations))
+        if idle:
+            self._settled_at = s.num_registrations
         self._guarded(self._optimize, idle)
         self._guarded(self._refine, res)
         res.duration_s = time.perf_counter() - t0

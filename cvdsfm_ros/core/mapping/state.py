@@ -153,7 +153,9 @@ class MapState:
         self.tracks = Tracks()
         self.obs = Observations()
         self.cameras = Cameras(self.builder)
-        self.covs = CovarianceCache(c.joint_marginals_max_poses if self.graph.defer else 0)
+        self.covs = CovarianceCache(c.joint_marginals_max_poses if self.graph.defer else 0,
+                                    c.joint_marginals_growth,
+                                    c.joint_marginals_every_update_max_poses)
         self.images: Dict[Hashable, ImageRecord] = {}
         self.by_idx: List[ImageRecord] = []
         self.initialized = False
