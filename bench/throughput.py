@@ -104,7 +104,7 @@ def run(n_images: int, window: int, seed: int, overrides: dict) -> List[dict]:
         n_win += 1
         st = m.status()
         if st['registered'] >= mark or im is prob.images[-1]:
-            row = {'registered': st['registered'], 'received': st['received'],
+            row = {'registered': st['registered'], 'received': st['received'], 'steps': n_win,
                    'step_s': t_win / n_win, 'images_per_s': n_win / t_win,
                    'global_updates': st['global_updates'],
                    'passes': getattr(m.state.covs, 'num_dense_passes', -1),
@@ -127,6 +127,8 @@ def plot(rows: List[dict], arrival_hz: float, path: Path) -> None:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+    if len(rows) > 1 and rows[-1]['steps'] < rows[0]['steps'] / 2:
+        rows = rows[:-1]  # a short last window (the stream's tail)
     x = [r['registered'] for r in rows]
     fig, ax = plt.subplots(figsize=(9, 4))
     bottom = np.zeros(len(rows))
