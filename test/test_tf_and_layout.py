@@ -169,7 +169,14 @@ def test_tf_round_trip_between_processes(ament_env, tmp_path):
         deadline = time.monotonic() + 60
         while not got and time.monotonic() < deadline and proc.poll() is None:
             executor.spin_once(timeout_sec=0.1)
+        # the publisher's node name comes with the ROS graph's discovery, which may trail its
+        # first message (it reads _NODE_NAME_UNKNOWN_ until then): wait for it, bounded
+        deadline = time.monotonic() + 20
         infos = node.get_publishers_info_by_topic('/tf')
+        while got and time.monotonic() < deadline and not any(
+                i.node_name == 'cvdsfm_test_tf_publisher' for i in infos):
+            executor.spin_once(timeout_sec=0.1)
+            infos = node.get_publishers_info_by_topic('/tf')
         executor.shutdown()
     finally:
         rclpy.try_shutdown(context=context)
