@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import collections
 import threading
-from typing import Any, Deque, List, Optional
+from typing import Any, Deque, List, Optional, Tuple
 
 import numpy as np
 from rclpy.node import Node
@@ -172,16 +172,24 @@ class FeatureMatcher(Node):
             len(scores), int(msg.descriptor_dim)).astype(np.float32)
         feats = Features(kp, scores, desc, (int(msg.image_width), int(msg.image_height)),
                          msg.extractor)
-        stamp_ns = stamp_to_ns(msg.header.stamp)
         kind = self.kinds[msg.vehicle]
-        fix = self.fixes.nearest(msg.vehicle, stamp_ns, self.vehicles.heading_max_age_s) or \
-            self.fixes.latest(msg.vehicle)
-        heading = self.headings.nearest(msg.vehicle, stamp_ns)
-        intr = self.inputs.intrinsics.get(msg.vehicle)
-        return FrontImage(msg.image_id, msg.vehicle, kind, feats,
-                          intr.K if intr is not None else None,
+        # on the executor thread: no waiting for a fix (the features came after the image)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        fix, heading, K = self._sensors_at(msg.vehicle, stamp_ns, 0.0)  # noqa: N806
+        return FrontImage(msg.image_id, msg.vehicle, kind, feats, K,
                           None if fix is None else fix.enu_m,
                           view_direction(kind, None if heading is None else heading.yaw_rad))
+
+    def _sensors_at(self, vehicle: str, stamp_ns: int, wait_s: float) -> Tuple[Any, Any, Any]:
+        """Return the fix (else the latest), heading and camera matrix of an image's instant.
+
+        ``wait_s``: how long to wait for a fix at or after the stamp (off the executor only).
+        """
+        fix = self.fixes.nearest(vehicle, stamp_ns, self.vehicles.heading_max_age_s, wait_s) or \
+            self.fixes.latest(vehicle)
+        intr = self.inputs.intrinsics.get(vehicle)
+        return fix, self.headings.nearest(vehicle, stamp_ns), \
+            intr.K if intr is not None else None
 
     def _on_error(self, item: Any, error: BaseException) -> None:
         vehicle, msg = item
@@ -200,11 +208,7 @@ class FeatureMatcher(Node):
         stamp_ns = stamp_to_ns(msg.header.stamp)
         iid = image_id(vehicle, stamp_ns)
         # the fix and heading of the image's instant (they may arrive just after it)
-        fix = self.fixes.nearest(vehicle, stamp_ns, self.vehicles.heading_max_age_s, 0.2) or \
-            self.fixes.latest(vehicle)
-        heading = self.headings.nearest(vehicle, stamp_ns)
-        intr = self.inputs.intrinsics.get(vehicle)
-        K = intr.K if intr is not None else None  # noqa: N806
+        fix, heading, K = self._sensors_at(vehicle, stamp_ns, 0.2)  # noqa: N806
         kind = self.kinds.get(vehicle, 'ground')
         fi = self.front.image(iid, vehicle, kind, image, K, None if fix is None else fix.enu_m,
                               None if heading is None else heading.yaw_rad,

@@ -39,6 +39,11 @@ def is_pose_key(key: int) -> bool:
     return (int(key) >> 56) == _POSE_CHR
 
 
+def pose_key_mask(keys: np.ndarray) -> np.ndarray:
+    """:func:`is_pose_key` of each key of a uint64 array (a boolean array)."""
+    return (np.asarray(keys, dtype=np.uint64) >> np.uint64(56)) == np.uint64(_POSE_CHR)
+
+
 def key_groups(groups: Dict[int, int]):
     """Build a KeyGroupMap for ISAM2.update's constrainedKeys (low groups go first)."""
     m = gtsam.KeyGroupMap()
@@ -199,7 +204,7 @@ def values(items: Dict[int, object]) -> gtsam.Values:
 
 def value_of(vals: gtsam.Values, key: int):
     """Read a pose (Pose3) or landmark ((3,) array) from Values."""
-    if gtsam.Symbol(key).chr() == ord('x'):
+    if is_pose_key(key):
         return vals.atPose3(key)
     return np.asarray(vals.atPoint3(key))
 

@@ -83,7 +83,7 @@ class Graph:
         self._remove_keys: Set[int] = set()
         self._local_cov: Dict[int, np.ndarray] = {}  # deferred pose -> cov given the map
         self.num_flushes = 0
-        self._isam_poses: tuple = (-1, set())  # (version, pose keys in iSAM2)
+        self._isam_poses = (-1, 0)  # (version, pose variables in iSAM2 then)
 
     @property
     def isam(self) -> gtsam.ISAM2:
@@ -129,13 +129,9 @@ class Graph:
 
     def num_isam_poses(self) -> int:
         """Return the number of pose variables in iSAM2 (not the deferred ones)."""
-        return len(self._pose_keys_in_isam())
-
-    def _pose_keys_in_isam(self) -> Set[int]:
         if self._isam_poses[0] != self.version:
             keys = np.array([int(k) for k in self.theta_view.keys()], dtype=np.uint64)
-            is_pose = (keys >> np.uint64(56)) == np.uint64(ord('x'))
-            self._isam_poses = (self.version, {int(k) for k in keys[is_pose]})
+            self._isam_poses = (self.version, int(ga.pose_key_mask(keys).sum()))
         return self._isam_poses[1]
 
     def local_covariance(self, key: int) -> Optional[np.ndarray]:
@@ -315,7 +311,7 @@ class Graph:
                         dtype=np.uint64)
         if keys.size == 0:
             return None
-        is_pose = (keys >> np.uint64(56)) == np.uint64(ord('x'))
+        is_pose = ga.pose_key_mask(keys)
         try:
             delta = self.isam.getDelta()
             delta.vector([int(keys[0])])
