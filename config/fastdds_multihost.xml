@@ -9,7 +9,10 @@
   - discovery by unicast to the peers in ROS_STATIC_PEERS (semicolon-separated addresses of
     the other hosts), which also works with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, so no
     multicast is sent anywhere;
-  - the same 0.5 s lease announcement as the one-host profile.
+  - a lease of 30 s (announced every 0.5 s): a host whose link drops for less than that is not
+    forgotten, and what its writers published meanwhile is resent from their history when the
+    link is back (the front ends keep 100 features, 1000 matches, 200 priors); a host gone
+    longer is forgotten, and what it published while away is lost to the others.
   Use: FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds_multihost.xml ROS_STATIC_PEERS=10.0.0.2
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -32,7 +35,7 @@
         <builtin>
           <discovery_config>
             <leaseDuration>
-              <sec>10</sec>
+              <sec>30</sec>
             </leaseDuration>
             <leaseAnnouncement>
               <sec>0</sec>

@@ -30,3 +30,7 @@ float32 confidence
 uint32 num_inliers
 # Which estimator produced it, e.g. "aerial_homography/sift+nn" or "ground_bev_correlation".
 string estimator
+# The NavSatFix the estimate started from (nearest the image in time; empty when there was none,
+# e.g. a search around the map's last pose): a mapper on another host takes it into its own
+# buffer, as for ImageFeatures.fix.
+sensor_msgs/NavSatFix[<=1] fix

@@ -21,3 +21,9 @@ uint32 descriptor_dim
 string descriptor_dtype
 # Descriptors as a row-major (N x descriptor_dim) array of descriptor_dtype, raw bytes.
 uint8[] descriptors
+# The image's own sensors as its front end saw them (topics of the vehicle it runs beside): the
+# NavSatFix nearest the image in time and the heading (sensor_msgs/Imu) at it; empty when there
+# was none. A mapper on another host takes them into its own buffers, so the image keeps its
+# GPS and heading when the best-effort sensor topics did not cross (a link outage).
+sensor_msgs/NavSatFix[<=1] fix
+sensor_msgs/Imu[<=1] heading

@@ -122,7 +122,7 @@ def write_bag(path: Path, storage: str, n: int = 6, own: bool = True,
             if own:
                 msgs['/prior'] = T['cvdsfm_ros/msg/CrossViewPrior'](
                     hdr, f'cam/{t}', 'cam', 0, True, '', 1.0 + i, 2.0, 0.3,
-                    np.eye(3).ravel() * (i + 1), 0.9, 17 + i, 'test')
+                    np.eye(3).ravel() * (i + 1), 0.9, 17 + i, 'test', [])
             for k, (topic, msg) in enumerate(msgs.items()):
                 stamp = t + k * 1000  # distinct stamps keep the order unambiguous
                 data = bytes(ts.serialize_cdr(msg, conns[topic].msgtype))

@@ -94,6 +94,27 @@ def test_learned_overlap(preset, real_images):
     check_overlap(preset, real_images)
 
 
+@pytest.mark.slow
+def test_float16_wire_descriptors_keep_the_matches(real_images):
+    """Learned descriptors sent as float16 (half the bytes) give the same verified matches."""
+    import dataclasses
+
+    from cvdsfm_ros.nodes.feature_matcher import wire_descriptors
+    pipe = pipeline('aliked+lightglue')
+    fa, fb = pipe.extract(real_images[0]), pipe.extract(real_images[1])
+    wire = wire_descriptors(fb.descriptors)
+    assert wire.dtype == np.float16 and wire.nbytes * 2 == fb.descriptors.nbytes
+    assert wire_descriptors(fb.descriptors, compact=False).dtype == np.float32
+    received = dataclasses.replace(fb, descriptors=wire.astype(np.float32))
+    m_full, m_half = pipe.match(fa, fb), pipe.match(fa, received)
+    full, half = pipe.verify(fa, fb, m_full), pipe.verify(fa, received, m_half)
+    ref = {tuple(r) for r in m_full.indices[full.inliers]}
+    got = {tuple(r) for r in m_half.indices[half.inliers]}
+    assert full.num_inliers >= MIN_OVERLAP_INLIERS['aliked+lightglue']
+    assert abs(half.num_inliers - full.num_inliers) <= 0.05 * full.num_inliers
+    assert len(ref & got) >= 0.9 * len(ref), (len(ref), len(got), len(ref & got))
+
+
 def synthetic_pair(image: np.ndarray, seed: int = 0):
     """Warp ``image`` by a known homography (rotation, scale, perspective)."""
     rng = np.random.default_rng(seed)

@@ -1,5 +1,7 @@
 """Camera mount and body poses (REP-103 axes), with covariances checked by sampling."""
 
+import time
+
 import numpy as np
 
 from cvdsfm_ros.core.frames import (R_LINK_OPTICAL, body_pose, mount_transform, rpy_matrix,
@@ -87,3 +89,39 @@ def test_imu_tilt_gives_the_camera_elevation_and_roll():
     # body pitched 10 deg nose down, camera 35 deg below the body's x axis: 45 deg down
     assert abs(measured.elevation_deg + 45.0) < 0.5 and abs(measured.roll_deg) < 6.0
     assert buf.nearest('drone0', int(1e6 * 1e9)).elevation_deg is None
+
+
+def test_fix_buffer_takes_late_fixes_in_stamp_order_and_each_once():
+    """A fix that comes late (from a front end's message) goes in by stamp; a repeat is skipped."""
+    import collections
+    from types import SimpleNamespace as NS
+
+    from cvdsfm_ros.core.geodesy import Datum, LocalFrame
+    from cvdsfm_ros.nodes.fixes import FixBuffer, insert_in_order
+    frame = LocalFrame(Datum(52.0, 5.0, 0.0))
+    buf = FixBuffer(frame, ['drone0'], maxlen=4)
+    t0 = time.monotonic()  # a vehicle that never sent a fix: no waiting for one
+    assert buf.nearest('drone0', 10**9, 1.0, wait_s=30.0) is None
+    assert time.monotonic() - t0 < 15.0
+
+    def fix(sec: int, lat_offset: float = 0.0):
+        return NS(header=NS(stamp=NS(sec=sec, nanosec=0)), status=NS(status=0),
+                  latitude=52.0 + lat_offset, longitude=5.0, altitude=10.0,
+                  position_covariance=[4.0, 0, 0, 0, 4.0, 0, 0, 0, 9.0],
+                  position_covariance_type=2)
+
+    for sec in (1, 2, 4):
+        assert buf.add('drone0', fix(sec))
+    assert buf.add('drone0', fix(3, 1e-4))  # late: between 2 and 4
+    assert buf.add('drone0', fix(3, 5e-4))  # the same instant again: kept once, the first
+    stamps = [f.stamp_ns // 10**9 for f in buf.fixes['drone0']]
+    assert stamps == [1, 2, 3, 4]
+    assert buf.latest('drone0').stamp_ns == 4 * 10**9
+    assert abs(buf.nearest('drone0', 3 * 10**9, 0.1).enu_m[1] - 11.1) < 0.2  # 1e-4 deg north
+    assert buf.nearest('drone0', 3 * 10**9, 0.1).msg.latitude == 52.0 + 1e-4
+    assert buf.add('drone0', fix(5))  # full: the oldest goes
+    assert [f.stamp_ns // 10**9 for f in buf.fixes['drone0']] == [2, 3, 4, 5]
+    item = collections.namedtuple('Item', 'stamp_ns')
+    full = collections.deque([item(2), item(3), item(5)], maxlen=3)
+    assert insert_in_order(full, item(4)) and [i.stamp_ns for i in full] == [3, 4, 5]
+    assert not insert_in_order(full, item(1))  # older than all a full buffer keeps

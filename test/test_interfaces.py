@@ -26,14 +26,25 @@ def _value(ftype: str, rng: np.random.Generator):
         'uint64': lambda: int(rng.integers(1 << 40)), 'int64': lambda: int(rng.integers(1e9)),
         'int16': lambda: int(rng.integers(1000))}
     if ftype.startswith('sequence<'):
-        inner = ftype[len('sequence<'):-1].split(',')[0]
-        return [_value(inner, rng) for _ in range(int(rng.integers(1, 40)))]
+        inner, *bound = ftype[len('sequence<'):-1].split(',')
+        n = int(bound[0]) if bound else int(rng.integers(1, 40))
+        return [_element(inner.strip(), rng) for _ in range(n)]
     if '[' in ftype:
         inner, n = ftype[:-1].split('[')
-        return [_value(inner, rng) for _ in range(int(n))]
+        return [_element(inner, rng) for _ in range(int(n))]
     if ftype in scalar:
         return scalar[ftype]()
     return None  # a nested message: filled recursively by the caller
+
+
+def _element(ftype: str, rng: np.random.Generator):
+    """One element of an array: a value, or a filled nested message (``pkg/Type``)."""
+    value = _value(ftype, rng)
+    if value is None:
+        import importlib
+        package, name = ftype.split('/')
+        value = fill(getattr(importlib.import_module(f'{package}.msg'), name)(), rng)
+    return value
 
 
 def fill(msg, rng: np.random.Generator):

@@ -173,6 +173,83 @@ def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
 
 
 @pytest.mark.ros
+def test_mapper_takes_the_fix_a_front_end_sent_with_the_features(ros_context):
+    """No fix on the sensor topic (another host, a link outage): the one in the message places it.
+
+    The feature_matcher puts the image's fix and heading into its ImageFeatures; a fix the
+    mapper has already (the same stamp) is not stored twice.
+    """
+    import time
+    from sensor_msgs.msg import Imu, NavSatFix
+
+    from cvdsfm_ros.msg import ImageFeatures
+    from cvdsfm_ros.nodes.mapper import MapperNode
+    node = MapperNode()
+    try:
+        vehicle = node.vehicles.names[0]
+        msg = ImageFeatures()
+        msg.header.stamp.sec = 1_700_000_000
+        msg.image_id, msg.vehicle = f'{vehicle}/1700000000000000000', vehicle
+        msg.image_width, msg.image_height = 640, 480
+        msg.keypoints = np.random.default_rng(0).uniform(0, 400, 200).astype(np.float32).tolist()
+        fix = NavSatFix()
+        fix.header.stamp = msg.header.stamp
+        fix.latitude, fix.longitude, fix.altitude = (node.datum.lat_deg, node.datum.lon_deg,
+                                                     node.datum.alt_m + 2.0)
+        fix.position_covariance = [9.0, 0, 0, 0, 9.0, 0, 0, 0, 25.0]
+        fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
+        fix.status.status = 0  # STATUS_FIX
+        heading = Imu()
+        heading.header.stamp = msg.header.stamp
+        heading.orientation.w = 1.0
+        heading.orientation_covariance = [1e3, 0, 0, 0, 1e3, 0, 0, 0, 0.01]
+        msg.fix, msg.heading = [fix], [heading]
+        node._on_features(msg)
+        assert len(node.fixes.fixes[vehicle]) == 1 and node.headings.nearest(
+            vehicle, 1_700_000_000 * 10**9) is not None
+        node._take_sensors(vehicle, [fix], [heading])  # the same again: kept once
+        assert len(node.fixes.fixes[vehicle]) == 1 and len(node.headings.buf[vehicle]) == 1
+        deadline = time.monotonic() + 20.0
+        while msg.image_id not in node.gps_fallback and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with node.lock:
+            node.gps_fallback[msg.image_id] = (0.0, None)  # the wait for a prior is over
+        while time.monotonic() < deadline:
+            with node.lock:
+                img = node.mapper.images.get(msg.image_id)
+                if img is not None and img.prior is not None:
+                    break
+            time.sleep(0.1)
+        assert img is not None and img.prior is not None
+        assert abs(img.prior.x_m) < 1.0 and abs(img.prior.y_m) < 1.0
+    finally:
+        node.close()
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_cross_view_prior_serves_only_its_vehicles(ros_context):
+    """serve_vehicles picks the images an instance estimates; an unknown vehicle is refused."""
+    from rclpy.parameter import Parameter
+
+    from cvdsfm_ros.core.config import ConfigError
+    from cvdsfm_ros.nodes.cross_view_prior import CrossViewPriorNode
+    node = CrossViewPriorNode(parameter_overrides=[Parameter('serve_vehicles',
+                                                             value=['drone0'])])
+    try:
+        assert node.served == {'drone0'}
+        topics = {name for name, _ in node.get_topic_names_and_types()}
+        subscribed = {s.topic_name for s in node.subscriptions}
+        assert '/drone0/image' in subscribed and '/ground0/image' not in subscribed, topics
+        assert '/ground0/fix' in subscribed  # the others' sensors still come
+    finally:
+        node.close()
+        node.destroy_node()
+    with pytest.raises(ConfigError, match='serve_vehicles: uav7'):
+        CrossViewPriorNode(parameter_overrides=[Parameter('serve_vehicles', value=['uav7'])])
+
+
+@pytest.mark.ros
 def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_context):
     """An instance serving ground0 pairs its images with drone0's, known from features only."""
     from pathlib import Path
@@ -194,6 +271,7 @@ def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_co
                                  None, None)
         msg = node._features_msg(ImageFeatures().header, other)
         assert msg.descriptor_dtype == 'uint8'  # SIFT's integer values, 4x fewer bytes
+        assert len(msg.fix) == 0 and len(msg.heading) == 0  # none known for it
         msg.image_id = 'drone0/1'
         node._on_other_features(msg)
         (kept,) = node.seen.snapshot()

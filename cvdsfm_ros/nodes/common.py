@@ -44,6 +44,17 @@ NAV_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE,
 # Derived data between our own nodes (features, matches, priors): reliable, deep queue.
 RELIABLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+# The front ends' outputs (features, matches, priors), which cross hosts in a split graph:
+# reliable, and deep enough that what a front end published while its link was down stays in
+# its writer's history to be resent when the link is back (within the Fast DDS lease of
+# config/fastdds_multihost.xml), and that the burst that then comes fits in the reader's.
+# Matches come several per image (one message per pair), features at up to ~300 KB each.
+FEATURES_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+MATCHES_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+PRIORS_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
 
 _ROS_TYPES = {
     bool: ParameterType.PARAMETER_BOOL,

@@ -162,6 +162,10 @@ class CrossViewNodeConfig:
                                read_only=True, choices=('aerial_homography', 'learned'))
     ground_estimator: str = _f('ground_bev_correlation', 'estimator for ground images',
                                read_only=True, choices=('ground_bev_correlation', 'learned'))
+    serve_vehicles: Tuple[str, ...] = _f((), 'the vehicles whose images this instance '
+                                         'estimates priors for (empty: all of vehicles.names; '
+                                         'one instance per vehicle host: its own vehicles)',
+                                         read_only=True)
 
 
 @dataclass(frozen=True)
@@ -185,6 +189,9 @@ class FeatureMatcherNodeConfig:
                                          'vehicles\' images are matched through their features, '
                                          'which their own instances publish on features_topic',
                                          read_only=True)
+    descriptor_wire: str = _f('compact', 'descriptors on features_topic: compact (SIFT as uint8, '
+                              'exactly; learned float descriptors as float16) or float32 as '
+                              'extracted', choices=('compact', 'float32'))
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,8 @@ from rclpy.node import Node
 from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
-from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
-                                     stamp_to_ns, subscribe_vehicle_sensors)
+from cvdsfm_ros.nodes.common import (PRIORS_QOS, RELIABLE_QOS, declare_config, image_id,
+                                     run_node, stamp_to_ns, subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import (CrossViewNodeConfig, DatumConfig, TerrainConfig,
                                       VehiclesConfig)
 from cvdsfm_ros.nodes.conversions import covariance3_to_list, tile_from_msg
@@ -33,8 +33,8 @@ from cvdsfm_ros.nodes.worker import BoundedWorker
 class CrossViewPriorNode(Node):
     """Images + NavSatFix in, CrossViewPrior out."""
 
-    def __init__(self) -> None:
-        super().__init__('cross_view_prior')
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__('cross_view_prior', **node_options)
         self.cfg = declare_config(self, CrossViewNodeConfig)
         self.datum = declare_config(self, DatumConfig, 'datum.')
         self.vehicles = declare_config(self, VehiclesConfig, 'vehicles.')
@@ -45,9 +45,13 @@ class CrossViewPriorNode(Node):
         from cvdsfm_ros.msg import CrossViewPrior
         from cvdsfm_ros.srv import GetTile
         self.prior_pub = self.create_publisher(CrossViewPrior, self.cfg.prior_topic,
-                                               RELIABLE_QOS)
+                                               PRIORS_QOS)
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
+        self.served = set(self.cfg.serve_vehicles or self.vehicles.names)
+        unknown = sorted(self.served - set(self.vehicles.names))
+        if unknown:
+            raise ConfigError(f'serve_vehicles: {", ".join(unknown)} not in vehicles.names')
         self.inputs = VehicleInputs(self.get_logger(), self.vehicles, self.frame)
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
@@ -62,7 +66,7 @@ class CrossViewPriorNode(Node):
                                     on_error=self._on_error)
         self._subscribe()
         self.diagnostics = Diagnostics(self, 1.0, self._health)
-        self.get_logger().info(f'ready: vehicles {", ".join(self.vehicles.names)}, tiles from '
+        self.get_logger().info(f'ready: vehicles {", ".join(sorted(self.served))}, tiles from '
                                f'{self.cfg.raster_path or self.cfg.tile_service}')
 
     def _load_core(self) -> None:
@@ -93,7 +97,7 @@ class CrossViewPriorNode(Node):
             self.create_subscription(CameraPose, self.cfg.map_pose_topic,
                                      lambda m: self.map_poses.add(m.vehicle, m), RELIABLE_QOS)
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
-                                  self._on_image)
+                                  self._on_image, self.served)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -183,6 +187,8 @@ class CrossViewPriorNode(Node):
         out.valid = bool(est.valid)
         out.reason = est.reason or ''
         out.estimator = est.estimator
+        if fix is not None and fix.msg is not None:
+            out.fix = [fix.msg]  # for a mapper that did not get it (another host)
         if est.valid:
             out.x_m, out.y_m, out.yaw_rad = float(est.x_m), float(est.y_m), float(est.yaw_rad)
             out.covariance = covariance3_to_list(est.covariance)

@@ -17,8 +17,9 @@ from rclpy.node import Node
 
 from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
-from cvdsfm_ros.nodes.common import (RELIABLE_QOS, declare_config, image_id, run_node,
-                                     stamp_to_ns, subscribe_vehicle_sensors)
+from cvdsfm_ros.nodes.common import (FEATURES_QOS, MATCHES_QOS, RELIABLE_QOS, declare_config,
+                                     image_id, run_node, stamp_to_ns,
+                                     subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import (DatumConfig, FeatureMatcherNodeConfig, TerrainConfig,
                                       VehiclesConfig)
 from cvdsfm_ros.nodes.health import Diagnostics, Report, worker_values
@@ -28,16 +29,22 @@ from cvdsfm_ros.nodes.worker import BoundedWorker
 _GEOMETRY = {'none': 0, 'homography': 1, 'essential': 2, 'fundamental': 3}
 
 
-def wire_descriptors(descriptors: np.ndarray) -> np.ndarray:
-    """Return descriptors as they go on the wire: uint8 when that is lossless, else as given.
+def wire_descriptors(descriptors: np.ndarray, compact: bool = True) -> np.ndarray:
+    """Return descriptors as they go on the wire.
 
     OpenCV's SIFT descriptors are integers 0-255 held as float32: as uint8 they are a quarter
-    of the bytes (1300 keypoints: 666 -> 166 KB of descriptors per image), exactly.
+    of the bytes (1300 keypoints: 666 -> 166 KB of descriptors per image), exactly. Other float
+    descriptors (DISK, ALIKED, XFeat: unit vectors) go as float16 when ``compact``: half the
+    bytes, each component within 2**-11 of its value relative to it, which leaves the matches
+    of the receiving instance's matcher all but unchanged (see the feature tests). Without
+    ``compact`` they go as given.
     """
     d = np.ascontiguousarray(descriptors)
     if d.dtype == np.float32 and d.size and d.min() >= 0.0 and d.max() <= 255.0 and \
             np.array_equal(d, np.round(d)):
         return d.astype(np.uint8)
+    if compact and d.dtype == np.float32 and d.size and np.abs(d).max() < 6.0e4:
+        return d.astype(np.float16)
     return d
 
 
@@ -80,9 +87,9 @@ class FeatureMatcher(Node):
         self.terrain = NodeTerrain(declare_config(self, TerrainConfig, 'terrain.'), self.frame)
         from cvdsfm_ros.msg import FrontendStatus, ImageFeatures, ImageMatches
         self.features_pub = self.create_publisher(ImageFeatures, self.cfg.features_topic,
-                                                  RELIABLE_QOS)
+                                                  FEATURES_QOS)
         self.matches_pub = self.create_publisher(ImageMatches, self.cfg.matches_topic,
-                                                 RELIABLE_QOS)
+                                                 MATCHES_QOS)
         self.status_pub = self.create_publisher(FrontendStatus, self.cfg.status_topic,
                                                 RELIABLE_QOS)
         self.pipeline = None
@@ -132,7 +139,7 @@ class FeatureMatcher(Node):
         if self.served != set(self.vehicles.names):  # the others' images come as features
             from cvdsfm_ros.msg import ImageFeatures
             self.create_subscription(ImageFeatures, self.cfg.features_topic,
-                                     self._on_other_features, RELIABLE_QOS)
+                                     self._on_other_features, FEATURES_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -217,7 +224,7 @@ class FeatureMatcher(Node):
             earlier = self.seen.snapshot()
         matched = self.front.match(fi, earlier)
         # the features and their matches go out together: the mapper steps once for both
-        self.features_pub.publish(self._features_msg(msg.header, fi))
+        self.features_pub.publish(self._features_msg(msg.header, fi, fix, heading))
         for pm in matched:
             self.matches_pub.publish(self._matches_msg(msg.header, pm.other, iid, pm.matches,
                                                        pm.verification))
@@ -243,7 +250,7 @@ class FeatureMatcher(Node):
             return None
         return Attitude(heading.elevation_deg, heading.roll_deg or 0.0, float(height))
 
-    def _features_msg(self, header: Any, fi: Any) -> Any:
+    def _features_msg(self, header: Any, fi: Any, fix: Any = None, heading: Any = None) -> Any:
         from cvdsfm_ros.msg import ImageFeatures
         feats = fi.features
         out = ImageFeatures()
@@ -254,10 +261,17 @@ class FeatureMatcher(Node):
         out.image_width, out.image_height = (int(v) for v in feats.image_size)
         out.keypoints = np.asarray(fi.keypoints, np.float32).reshape(-1).tolist()
         out.scores = np.asarray(feats.scores, np.float32).tolist()
-        desc = wire_descriptors(feats.descriptors)
+        desc = wire_descriptors(feats.descriptors, self.cfg.descriptor_wire == 'compact')
         out.descriptor_dim = int(desc.shape[1]) if desc.ndim == 2 else 0
         out.descriptor_dtype = str(desc.dtype)
         out.descriptors = desc.tobytes()
+        # the image's own sensors, for a mapper that did not get them (another host)
+        stamp_ns = stamp_to_ns(header.stamp)
+        max_age_ns = self.vehicles.heading_max_age_s * 1e9
+        if fix is not None and fix.msg is not None and abs(fix.stamp_ns - stamp_ns) <= max_age_ns:
+            out.fix = [fix.msg]
+        if heading is not None and heading.msg is not None:
+            out.heading = [heading.msg]
         return out
 
     def _matches_msg(self, header: Any, id_a: str, id_b: str, m: Any, v: Any) -> Any:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Deque, Dict, Iterable, Optional
 
 import numpy as np
@@ -22,6 +22,30 @@ class Fix:
     stamp_ns: int
     enu_m: np.ndarray
     sigma_h_m: float
+    msg: Any = field(default=None, compare=False, repr=False)  # the NavSatFix it came from
+
+
+def insert_in_order(buf: Deque[Any], item: Any) -> bool:
+    """Put ``item`` into ``buf`` by ``stamp_ns`` (a late one goes before newer ones).
+
+    Returns False, changing nothing, when an item of that stamp is there already (the same
+    measurement again: from the sensor topic and from a front end's message).
+    """
+    i = len(buf)
+    while i > 0 and buf[i - 1].stamp_ns > item.stamp_ns:
+        i -= 1
+    if i > 0 and buf[i - 1].stamp_ns == item.stamp_ns:
+        return False
+    if i == len(buf):
+        buf.append(item)  # the usual case; a full deque drops its oldest
+    elif len(buf) == buf.maxlen:
+        if i == 0:
+            return False  # older than everything kept
+        buf.popleft()
+        buf.insert(i - 1, item)
+    else:
+        buf.insert(i, item)
+    return True
 
 
 class FixBuffer:
@@ -60,9 +84,9 @@ class FixBuffer:
             return False
         e, n, u = self.frame.lla_to_enu(msg.latitude, msg.longitude, msg.altitude)
         fix = Fix(stamp_to_ns(msg.header.stamp), np.array([float(e), float(n), float(u)]),
-                  fix_sigma_m(msg, self.default_sigma_m))
+                  fix_sigma_m(msg, self.default_sigma_m), msg)
         with self.cond:
-            self.fixes[vehicle].append(fix)
+            insert_in_order(self.fixes[vehicle], fix)
             self.cond.notify_all()
         return True
 
@@ -78,12 +102,13 @@ class FixBuffer:
 
         With ``wait_s`` > 0 (call it off the executor thread) it first waits that long for a
         fix at or after the stamp, since a fix and an image of one instant may come in either
-        order.
+        order; but not for a vehicle that has sent no fix yet (one without GPS would pay the
+        wait on every image).
         """
         deadline = time.monotonic() + wait_s
         with self.cond:
             buf = self.fixes.get(vehicle, collections.deque())
-            while (not buf or buf[-1].stamp_ns < stamp_ns) and time.monotonic() < deadline:
+            while buf and buf[-1].stamp_ns < stamp_ns and time.monotonic() < deadline:
                 self.cond.wait(0.05)
             best = min(buf, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
         if best is None or abs(best.stamp_ns - stamp_ns) > max_age_s * 1e9:
@@ -106,6 +131,7 @@ class Heading:
     # its tilt (roll and pitch variances under 0.1 rad^2); else None.
     elevation_deg: Optional[float] = None
     roll_deg: Optional[float] = None
+    msg: Any = field(default=None, compare=False, repr=False)  # the Imu it came from
 
 
 class HeadingBuffer:
@@ -157,9 +183,9 @@ class HeadingBuffer:
             down, about = tilt_of_rotation(R_cam)
             elevation, roll_cam = -float(np.degrees(down)), float(np.degrees(about))
         h = Heading(stamp_to_ns(msg.header.stamp), yaw_of_rotation(R_cam),
-                    float(np.sqrt(var)), elevation, roll_cam)
+                    float(np.sqrt(var)), elevation, roll_cam, msg)
         with self.lock:
-            self.buf[vehicle].append(h)
+            insert_in_order(self.buf[vehicle], h)
         return True
 
     def nearest(self, vehicle: str, stamp_ns: int) -> Optional[Heading]:

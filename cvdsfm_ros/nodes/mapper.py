@@ -23,9 +23,10 @@ from rclpy.node import Node
 from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import attach_gps, gps_prior_observation
-from cvdsfm_ros.nodes.common import (LATCHED_QOS, NAV_QOS, RELIABLE_QOS, SENSOR_QOS,
-                                     declare_config, image_id, ns_to_stamp, run_node,
-                                     stamp_to_ns, subscribe_vehicle_sensors, vehicle_topic)
+from cvdsfm_ros.nodes.common import (FEATURES_QOS, LATCHED_QOS, MATCHES_QOS, NAV_QOS,
+                                     PRIORS_QOS, RELIABLE_QOS, SENSOR_QOS, declare_config,
+                                     image_id, ns_to_stamp, run_node, stamp_to_ns,
+                                     subscribe_vehicle_sensors, vehicle_topic)
 from cvdsfm_ros.nodes.configs import DatumConfig, MapperNodeConfig, VehiclesConfig
 from cvdsfm_ros.nodes.health import Diagnostics, Latency, Report
 from cvdsfm_ros.nodes.inputs import features_problem
@@ -114,11 +115,11 @@ class MapperNode(Node):
                 restored = self._load_map(Mapper)
             self._rotate_save_dir()
         self.create_subscription(ImageFeatures, self.cfg.features_topic, self._on_features,
-                                 RELIABLE_QOS)
+                                 FEATURES_QOS)
         self.create_subscription(ImageMatches, self.cfg.matches_topic, self._on_matches,
-                                 RELIABLE_QOS)
+                                 MATCHES_QOS)
         self.create_subscription(CrossViewPrior, self.cfg.prior_topic, self._on_prior,
-                                 RELIABLE_QOS)
+                                 PRIORS_QOS)
         self.inputs = VehicleInputs(self.get_logger(), self.vehicles, self.frame)
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
@@ -176,6 +177,7 @@ class MapperNode(Node):
         from cvdsfm_ros.core.mapping import ImageObservation
         arrived_s = time.monotonic()
         vehicle = msg.vehicle
+        self._take_sensors(vehicle, msg.fix, msg.heading)
         try:
             kp = np.frombuffer(msg.keypoints, np.float32).reshape(-1, 2).astype(float)
             problem = features_problem(msg, kp, self.kinds)
@@ -201,6 +203,19 @@ class MapperNode(Node):
             return
         fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
         self._post(lambda: self._add_image(obs, fix, arrived_s))
+
+    def _take_sensors(self, vehicle: str, fixes: Any, headings: Any) -> None:
+        """Buffer the fix and heading a front end sent with an image (unless known already).
+
+        On one host they are the copies of what came on the sensor topics; from another host
+        they are what those best-effort topics may have lost on the way (a link outage).
+        """
+        if vehicle not in self.kinds:
+            return
+        for f in fixes:
+            self.fixes.add(vehicle, f)
+        for h in headings:
+            self.headings.add(vehicle, h)
 
     def _gps_prior(self, iid: str) -> Any:
         """Return the GPS prior of an image from the fix nearest its stamp (None: no fix)."""
@@ -272,6 +287,7 @@ class MapperNode(Node):
         prior = PriorObservation(image_id=msg.image_id, x_m=msg.x_m, y_m=msg.y_m,
                                  yaw_rad=msg.yaw_rad, covariance=cov,
                                  confidence=float(msg.confidence))
+        self._take_sensors(msg.vehicle, msg.fix, ())
         if self.cfg.use_gps:
             attach_gps(prior, *self._gps_of(msg.vehicle, stamp_to_ns(msg.header.stamp)))
         self._post(lambda: self._add_prior(prior))
