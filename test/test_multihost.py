@@ -1,134 +1,69 @@
-"""The graph split over two "hosts": Linux network namespaces joined by a veth pair.
+"""A fleet's graph split over three "hosts": Linux network namespaces on a bridge.
 
-The vehicle host runs the front ends, the tile server and the bag replay (the images stay
-there); the station host runs the mapper and records its poses. Fast DDS talks over the veth
-only, with ``config/fastdds_multihost.xml`` (UDP, no shared memory) and ``ROS_STATIC_PEERS``
-(unicast discovery to the other namespace's address; the discovery range stays LOCALHOST).
-The namespaces, the veth pair and its addresses are the test's own and are removed at the end.
-Needs root (CAP_NET_ADMIN) and ``ip``; skips saying which is missing.
+The ground host runs the ground vehicles' front ends (feature_matcher, cross_view_prior, each
+with ``serve_vehicles``) and their replay, the drone host the drones'; the station runs the
+mapper and records its poses (``bench/multihost.py`` does the running, ``bench/hosts.py`` the
+namespaces). Fast DDS talks over the bridge only, with ``config/fastdds_multihost.xml`` (UDP, no
+shared memory) and ``ROS_STATIC_PEERS`` (unicast discovery to the other namespaces' addresses;
+the discovery range stays LOCALHOST). The drone host's link goes down for 10 s mid-replay.
+The namespaces, the bridge, the veth pairs and their addresses are the test's own and are
+removed at the end. Needs root (CAP_NET_ADMIN) and ``ip``; skips saying which is missing.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
-import signal
+import argparse
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import pytest
 
 from conftest import REPO, child_env
 
+sys.path.insert(0, str(REPO / 'bench'))
+import hosts as simulated  # noqa: E402
+import multihost  # noqa: E402
+
 pytestmark = [pytest.mark.slow, pytest.mark.ros]
-
-VEHICLE_NODES = ('tile_server', 'cross_view_prior', 'feature_matcher')
-
-
-def _ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(['ip', *args], capture_output=True, text=True, timeout=20)
 
 
 @pytest.fixture
-def hosts():
-    """Create two namespaces joined by a veth pair; yield (names, addresses); remove them."""
-    if shutil.which('ip') is None:
-        pytest.skip('the ip command (iproute2) is not installed')
-    if os.geteuid() != 0:
-        pytest.skip('network namespaces need root (CAP_NET_ADMIN)')
-    tag = f'{os.getpid() % 100000}'
-    names = (f'cvdsfm_veh_{tag}', f'cvdsfm_sta_{tag}')
-    octet = 10 + os.getpid() % 200
-    addrs = (f'10.231.{octet}.1', f'10.231.{octet}.2')
-    made = []
-    veth = (f'cvv{tag}', f'cvs{tag}')
+def three_hosts():
+    """Make the station, ground and drone hosts; remove them at the end."""
+    why = simulated.unavailable()
+    if why:
+        pytest.skip(why)
     try:
-        for n in names:
-            r = _ip('netns', 'add', n)
-            if r.returncode != 0:
-                pytest.skip(f'cannot create a network namespace ({r.stderr.strip()}): needs '
-                            'root / CAP_NET_ADMIN')
-            made.append(n)
-        steps = [('link', 'add', veth[0], 'type', 'veth', 'peer', 'name', veth[1])]
-        for n, v, a in zip(names, veth, addrs):
-            steps += [('link', 'set', v, 'netns', n),
-                      ('-n', n, 'addr', 'add', f'{a}/24', 'dev', v),
-                      ('-n', n, 'link', 'set', v, 'up'), ('-n', n, 'link', 'set', 'lo', 'up')]
-        for s in steps:
-            r = _ip(*s)
-            if r.returncode != 0:
-                pytest.skip(f'cannot set up the veth pair (ip {" ".join(s)}: '
-                            f'{r.stderr.strip()})')
-        yield names, addrs
-    finally:
-        for n in made:
-            _ip('netns', 'delete', n)  # with the veth ends moved into it
-        _ip('link', 'delete', veth[0])  # one left behind by a failed set-up
-
-
-def _env(peer: str) -> dict:
-    return child_env(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_STATIC_PEERS=peer,
-                     FASTRTPS_DEFAULT_PROFILES_FILE=str(REPO / 'config' /
-                                                        'fastdds_multihost.xml'),
-                     PYTHONUNBUFFERED='1')
-
-
-def _start(ns: str, peer: str, cmd: list, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(['ip', 'netns', 'exec', ns, *cmd], env=_env(peer),
-                            stdout=open(log, 'w'), stderr=subprocess.STDOUT,
-                            start_new_session=True)
-
-
-def _stop(procs: list) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-    deadline = time.monotonic() + 20
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
-
-
-def test_graph_split_over_two_hosts_localizes_the_world(hosts, tmp_path):
-    """Front ends on the vehicle host, the mapper on the station: every image gets a pose."""
-    from cvdsfm_ros.cli.demo import ensure_world, graph_params
-    from cvdsfm_ros.core.poses_io import read_estimates
-    (veh, sta), (veh_ip, sta_ip) = hosts
-    world = ensure_world(tmp_path / 'world', 'tiny', 0, say=lambda _: None)
-    params = graph_params(world, 'sift+nn', tmp_path / 'params.yaml')
-    py = [sys.executable, '-m']
-    procs = []
+        made = simulated.Hosts(multihost.HOSTS)
+    except simulated.HostsError as e:
+        pytest.skip(f'cannot create the network namespaces here: {e}')
     try:
-        node_args = ['--ros-args', '--params-file', str(params)]
-        procs.append(_start(sta, veh_ip, py + ['cvdsfm_ros.nodes.mapper', *node_args],
-                            tmp_path / 'mapper.log'))
-        for node in VEHICLE_NODES:
-            procs.append(_start(veh, sta_ip, py + [f'cvdsfm_ros.nodes.{node}', *node_args],
-                                tmp_path / f'{node}.log'))
-        recording = tmp_path / 'poses.mcap'
-        procs.append(_start(sta, veh_ip, py + ['cvdsfm_ros.cli', 'record', str(recording),
-                                               '--topics', '/localization/camera_poses',
-                                               '--quiet'], tmp_path / 'record.log'))
-        play = subprocess.run(
-            ['ip', 'netns', 'exec', veh, *py, 'cvdsfm_ros.cli', 'play',
-             str(world / 'bag_mcap'), '--wait-for-subscribers', '60', '--wait-for-nodes',
-             *VEHICLE_NODES[1:], 'mapper', '--start-delay', '2'],
-            env=_env(sta_ip), capture_output=True, text=True, timeout=180)
-        (tmp_path / 'play.log').write_text(play.stdout + play.stderr)
-        assert play.returncode == 0, play.stdout[-2000:] + play.stderr[-2000:]
-        time.sleep(15.0)  # the mapper finishes its last images
-        dead = [p.args[3] for p in procs if p.poll() is not None]
-        assert not dead, f'processes died: {dead}'
+        yield made
     finally:
-        _stop(procs)
-    logs = {p.name: p.read_text()[-1500:] for p in tmp_path.glob('*.log')}
-    estimates = read_estimates(recording)
-    posed = {e.name for e in estimates}
-    registered = {e.name for e in estimates if e.mode == 'registered'}
-    assert len(posed) >= 18, (len(posed), logs)  # of 20: the one-host demo poses all
-    assert len(registered) >= 5, (len(registered), logs)
+        made.close()
+    left = subprocess.run(['ip', 'netns', 'list'], capture_output=True, text=True).stdout
+    assert made.tag not in left, left
+
+
+def test_fleet_over_three_hosts_rides_out_a_link_outage(three_hosts, tmp_path):
+    """Every image reaches the map once, none lost while the drone host was cut off."""
+    world = tmp_path / 'world'
+    subprocess.run([sys.executable, '-m', 'cvdsfm_ros.cli', 'synth', str(world), '--preset',
+                    'tiny', '--ground-vehicles', '2', '--drones', '2', '--no-progress'],
+                   check=True, env=child_env(), capture_output=True, timeout=300)
+    fleet = multihost.groups(world)
+    assert fleet == {'ground': ['ground0', 'ground1'], 'drones': ['drone0', 'drone1']}
+    args = argparse.Namespace(out=tmp_path, features='sift+nn', rate=0.5, outage_at_s=4.0,
+                              outage_s=10.0, quiet_s=8.0, settle_s=120.0)
+    run = multihost.run_once('outage', world, fleet, args, three_hosts)
+    logs = {p.name: p.read_text()[-1500:] for p in (tmp_path / 'run_outage').glob('*.log')}
+    assert not run.dead, (run.dead, logs)
+    assert run.outage.startswith('drone host off'), logs
+    fm = run.state['fm']
+    published = sum(v['frames_processed'] for v in fm.values())
+    assert len(fm) == 2 and published == 40, (fm, logs)  # 10 images of each of 4 vehicles
+    assert run.state['mapper']['images_received'] == published, (run.state, logs)
+    assert 'repeated' not in run.state.get('refused', ''), run.state['refused']
+    assert run.report is not None and run.report['estimated'] >= 38, (run.report, logs)
+    assert run.report['registered'] >= 15, run.report['registered']
+    assert all(v['messages'] >= 8 and v['rising'] for v in run.nav.values()), run.nav
