@@ -50,8 +50,12 @@ def running_node(module: str, *ros_args: str):
                             text=True)
     rclpy.init()
     log = {'proc': proc}
+    failed = False
     try:
         yield log
+    except BaseException:
+        failed = True
+        raise
     finally:
         rclpy.try_shutdown()
         proc.send_signal(signal.SIGINT)
@@ -61,3 +65,6 @@ def running_node(module: str, *ros_args: str):
             proc.kill()
             log['out'] = proc.communicate()[0]
         log['rc'] = proc.returncode
+        if failed:  # pytest shows this with the failure
+            print(f'--- {module} (exit {proc.returncode}), last lines of its log:')
+            print('\n'.join(log['out'].splitlines()[-80:]))

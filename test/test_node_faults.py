@@ -90,7 +90,7 @@ def test_feature_matcher_survives_every_bad_input_class(world):
     from cvdsfm_ros.nodes.common import RELIABLE_QOS
     datum_args, d = _datum_args(world)
     args = ['-p', 'preset:=sift+nn', '-p', 'vehicles.names:=[ground0,drone0]',
-            '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'queue_size:=2',
+            '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'queue_size:=3',
             '-p', 'status_period_s:=0.5']
     with running_node('cvdsfm_ros.nodes.feature_matcher', *datum_args, *args) as log:
         node = rclpy.create_node('faults_test')
@@ -141,9 +141,6 @@ def test_feature_matcher_survives_every_bad_input_class(world):
         bayer[1::2, 0::2] = rgb[3][1::2, 0::2, 1]
         bayer[1::2, 1::2] = rgb[3][1::2, 1::2, 2]
         send_good(_image(bayer, 'bayer_rggb8', next(sec)))
-        # a 6000x4000 frame: over the transport's message limit, it never arrives whole
-        img_pub.publish(_image(np.zeros((4000, 6000), np.uint8), 'mono8', next(sec)))
-        _spin(node, 0.5)
         send_good(_image(rgb[3], 'rgb8', next(sec)))
         # camera infos without a calibration
         info = CameraInfo(width=320, height=240)
@@ -184,7 +181,9 @@ def test_feature_matcher_survives_every_bad_input_class(world):
                 not want <= {f.image_id for f in feats}:
             _spin(node, 0.2)
         got = {f.image_id for f in feats}
-        assert want <= got, f'good images not processed: {sorted(want - got)}'
+        last = status[-1] if status else None
+        assert want <= got, (f'good images not processed: {sorted(want - got)}; status '
+                             f'{last}; diagnostics {diag.values}')
         assert not {f'ground0/{s * 10 ** 9}' for s in (0,)} & got
         _spin(node, 1.5)
         counts = diag.values.get('rejected_by_reason', '')
@@ -196,6 +195,18 @@ def test_feature_matcher_survives_every_bad_input_class(world):
         assert 1 in diag.levels  # WARN in the periods with rejections
         assert status[-1].frames_dropped > 0 and status[-1].frames_rejected >= 5
         assert status[-1].inputs_rejected >= 7
+        # last, a 6000x4000 frame (24 MB): over the shared-memory transport's message limit,
+        # it comes in UDP fragments or not at all, and while in flight it can hold up the
+        # node's other inputs for a while (so not amid the counted ones); the node goes on
+        img_pub.publish(_image(np.zeros((4000, 6000), np.uint8), 'mono8', next(sec)))
+        _spin(node, 3.0)
+        after = _image(rgb[0], 'rgb8', next(sec))
+        img_pub.publish(after)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and \
+                f'ground0/{after.header.stamp.sec * 10 ** 9}' not in {f.image_id for f in feats}:
+            _spin(node, 0.2)
+        assert f'ground0/{after.header.stamp.sec * 10 ** 9}' in {f.image_id for f in feats}
         assert log['proc'].poll() is None, 'the node died'
         node.destroy_node()
     assert log['rc'] == 0, log['out'][-3000:]
