@@ -15,7 +15,8 @@ uint32 image_height
 float32[] keypoints
 # One detection score per keypoint.
 float32[] scores
-# Number of descriptor components per keypoint.
+# Number of descriptor components per keypoint; 0 on the mapper's topic (features), which
+# carries no descriptors: only the feature_matcher instances' own topic (features/peers) does.
 uint32 descriptor_dim
 # numpy dtype name of one component: "float32", "float16" or "uint8".
 string descriptor_dtype

@@ -292,6 +292,13 @@ def test_feature_matcher_per_vehicle_matches_the_other_instances_features(ros_co
         kept = node.seen.snapshot()[-1]
         assert kept.image_id == 'drone0/3' and len(node.seen) == 2
         assert np.array_equal(kept.features.keypoints, other.features.keypoints)
+        # the mapper's topic carries no descriptors; the instances' own topic does
+        assert {s.topic_name for s in node.subscriptions} >= {'/features/peers'}
+        out = node._features_msg(ImageFeatures().header, mine)
+        n_desc = len(out.descriptors)
+        node._publish_features(out)
+        assert n_desc == 128 * len(out.scores) and out.descriptor_dim == 0
+        assert len(out.descriptors) == 0 and len(out.keypoints) >= 2 * len(out.scores)
     finally:
         node.close()
         node.destroy_node()

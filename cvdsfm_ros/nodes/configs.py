@@ -175,7 +175,11 @@ class FeatureMatcherNodeConfig:
     preset: str = _f('disk+lightglue', 'feature preset (extractor + matcher)', read_only=True,
                      choices=('disk+lightglue', 'aliked+lightglue', 'sift+nn',
                               'xfeat+lighterglue'))
-    features_topic: str = _f('features', 'output ImageFeatures topic')
+    features_topic: str = _f('features', 'output ImageFeatures topic, for the mapper: keypoints '
+                             'and scores, no descriptors (descriptor_dim 0)')
+    peer_features_topic: str = _f('features/peers', 'ImageFeatures with descriptors, for the '
+                                  'other instances (serve_vehicles); published only while one '
+                                  'subscribes', read_only=True)
     matches_topic: str = _f('matches', 'output ImageMatches topic')
     status_topic: str = _f('feature_matcher/status', 'output FrontendStatus topic')
     queue_size: int = _f(8, 'frames waiting for extraction', min=1, max=1000)
@@ -187,11 +191,12 @@ class FeatureMatcherNodeConfig:
     serve_vehicles: Tuple[str, ...] = _f((), 'the vehicles whose images this instance extracts '
                                          'and matches (empty: all of vehicles.names); the other '
                                          'vehicles\' images are matched through their features, '
-                                         'which their own instances publish on features_topic',
+                                         'which their own instances publish on '
+                                         'peer_features_topic',
                                          read_only=True)
-    descriptor_wire: str = _f('compact', 'descriptors on features_topic: compact (SIFT as uint8, '
-                              'exactly; learned float descriptors as float16) or float32 as '
-                              'extracted', choices=('compact', 'float32'))
+    descriptor_wire: str = _f('compact', 'descriptors on peer_features_topic: compact (SIFT '
+                              'as uint8, exactly; learned float descriptors as float16) or '
+                              'float32 as extracted', choices=('compact', 'float32'))
 
 
 @dataclass(frozen=True)

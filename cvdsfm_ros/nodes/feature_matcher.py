@@ -88,6 +88,8 @@ class FeatureMatcher(Node):
         from cvdsfm_ros.msg import FrontendStatus, ImageFeatures, ImageMatches
         self.features_pub = self.create_publisher(ImageFeatures, self.cfg.features_topic,
                                                   FEATURES_QOS)
+        self.peer_features_pub = self.create_publisher(ImageFeatures,
+                                                       self.cfg.peer_features_topic, FEATURES_QOS)
         self.matches_pub = self.create_publisher(ImageMatches, self.cfg.matches_topic,
                                                  MATCHES_QOS)
         self.status_pub = self.create_publisher(FrontendStatus, self.cfg.status_topic,
@@ -138,7 +140,7 @@ class FeatureMatcher(Node):
                                   self._on_image, self.served)
         if self.served != set(self.vehicles.names):  # the others' images come as features
             from cvdsfm_ros.msg import ImageFeatures
-            self.create_subscription(ImageFeatures, self.cfg.features_topic,
+            self.create_subscription(ImageFeatures, self.cfg.peer_features_topic,
                                      self._on_other_features, FEATURES_QOS)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
@@ -224,7 +226,7 @@ class FeatureMatcher(Node):
             earlier = self.seen.snapshot()
         matched = self.front.match(fi, earlier)
         # the features and their matches go out together: the mapper steps once for both
-        self.features_pub.publish(self._features_msg(msg.header, fi, fix, heading))
+        self._publish_features(self._features_msg(msg.header, fi, fix, heading))
         for pm in matched:
             self.matches_pub.publish(self._matches_msg(msg.header, pm.other, iid, pm.matches,
                                                        pm.verification))
@@ -249,6 +251,17 @@ class FeatureMatcher(Node):
         if heading is None or heading.elevation_deg is None or not height or height <= 0:
             return None
         return Attitude(heading.elevation_deg, heading.roll_deg or 0.0, float(height))
+
+    def _publish_features(self, msg: Any) -> None:
+        """Publish an image's features, with descriptors only where they are needed.
+
+        The other instances (if any listen) get them whole; the mapper, which needs the
+        keypoints only, without descriptors (SIFT: a tenth of the bytes).
+        """
+        if self.peer_features_pub.get_subscription_count() > 0:
+            self.peer_features_pub.publish(msg)
+        msg.descriptor_dim, msg.descriptors = 0, b''
+        self.features_pub.publish(msg)
 
     def _features_msg(self, header: Any, fi: Any, fix: Any = None, heading: Any = None) -> Any:
         from cvdsfm_ros.msg import ImageFeatures
