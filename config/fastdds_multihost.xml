@@ -9,10 +9,14 @@
   - discovery by unicast to the peers in ROS_STATIC_PEERS (semicolon-separated addresses of
     the other hosts), which also works with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, so no
     multicast is sent anywhere;
-  - a lease of 30 s (announced every 0.5 s): a host whose link drops for less than that is not
-    forgotten, and what its writers published meanwhile is resent from their history when the
-    link is back (the front ends keep 100 features, 1000 matches, 200 priors); a host gone
-    longer is forgotten, and what it published while away is lost to the others.
+  - a lease of 30 s: a host whose link drops for less than that is not forgotten, and what
+    its writers published meanwhile is resent from their history when the link is back (the
+    front ends keep 100 features, 1000 matches, 200 priors); a host gone longer is forgotten,
+    and what it published while away is lost to the others;
+  - each participant announces itself every 3 s (Fast DDS' default; a new participant still
+    announces at once, five times 0.1 s apart): every announcement goes to every peer, and at
+    0.5 s they were most of what crossed the link (a vehicle host with two nodes sent 280 KiB/s
+    while idle, 50 KiB/s at 3 s).
   Use: FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds_multihost.xml ROS_STATIC_PEERS=10.0.0.2
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -38,8 +42,7 @@
               <sec>30</sec>
             </leaseDuration>
             <leaseAnnouncement>
-              <sec>0</sec>
-              <nanosec>500000000</nanosec>
+              <sec>3</sec>
             </leaseAnnouncement>
           </discovery_config>
         </builtin>
