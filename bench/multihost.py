@@ -27,8 +27,10 @@ is scored by the project's evaluator. Printed per run: images posed / registered
 and horizontal median, the 1/2/3-sigma shares of the position errors (a calibrated 2-D Gaussian:
 39 / 86 / 99 %), images whose features the front ends published vs those that reached the
 station and the mapper, images the mapper refused as repeated; for the split runs the bytes on
-the wire per image (each vehicle host's interface, both directions, discovery included) and for
-the outage run what happened during it. Then the comparison against the targets: registered and
+the wire (each vehicle host's interface, both directions): per image from the first image to
+settled, and the same less the links' idle rate (DDS announcements and heartbeats, counted for
+``--idle-s`` once settled), the discovery traffic before the first image and that idle rate;
+for the outage run what happened during it. Then the comparison against the targets: registered and
 aligned mean of ``three`` within 5 % of ``one``, nothing lost in ``outage``.
 
     sudo ROS_DOMAIN_ID=131 python bench/multihost.py --out /tmp/mh
@@ -89,6 +91,8 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='after the replay, stop once no CameraPose came for this long (10)')
     p.add_argument('--settle-s', type=float, default=180.0,
                    help='longest wait after the replay (default 180)')
+    p.add_argument('--idle-s', type=float, default=10.0,
+                   help='split runs: seconds of counting the links\' idle traffic once settled')
     p.add_argument('--monitor', type=Path, default=None, help=argparse.SUPPRESS)
     p.add_argument('--status-topics', nargs='*', default=[], help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -265,6 +269,12 @@ class Run:
     dead: List[str] = field(default_factory=list)
     # per vehicle: nav measurements (PoseWithCovarianceStamped) and whether their stamps rise
     nav: Dict[str, Any] = field(default_factory=dict)
+    # per vehicle host: bytes before the first image (discovery), bytes/s once the graph
+    # settled (announcements, heartbeats), and the seconds from the first image to settled
+    # (the span ``wire`` counts)
+    startup: Dict[str, Dict[str, int]] = field(default_factory=dict)
+    idle: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    wire_s: float = 0.0
 
 
 class Placement:
@@ -339,6 +349,11 @@ def run_once(name: str, world: Path, fleet: Dict[str, List[str]], args: argparse
     outage, settled = '', 'not reached'
     players: Dict[str, subprocess.Popen] = {}
     wire0: Dict[str, Dict[str, int]] = {}
+    wire_play: Dict[str, Dict[str, int]] = {}
+    wire: Dict[str, Dict[str, int]] = {}
+    startup: Dict[str, Dict[str, int]] = {}
+    idle: Dict[str, Dict[str, float]] = {}
+    wire_s = 0.0
     try:
         place.start('station', 'mapper', node_cmd('mapper', 'mapper', params),
                     run_dir / 'mapper.log')
@@ -375,6 +390,9 @@ def run_once(name: str, world: Path, fleet: Dict[str, List[str]], args: argparse
             if not started and any(v.get('frames_received', 0)
                                    for v in s.get('fm', {}).values()):
                 started, t_play = True, now  # the first image reached a front end
+                if hosts is not None:
+                    wire_play = {g: hosts.counters(g) for g in fleet}
+                    startup = {g: diff(wire_play[g], wire0[g]) for g in fleet}
                 log(f'{name}: replay started {now - t_start:.0f} s after the nodes')
             if name == 'outage' and started and down_at is None and \
                     now - t_play >= args.outage_at_s:
@@ -416,24 +434,28 @@ def run_once(name: str, world: Path, fleet: Dict[str, List[str]], args: argparse
                 settled = f'cut off after {args.settle_s:.0f} s'
                 break
         dead = place.dead(skip=tuple(f'play_{g}' for g in fleet))
+        if hosts is not None and wire_play:
+            c_end, wire_s = {g: hosts.counters(g) for g in fleet}, time.monotonic() - t_play
+            wire = {g: diff(c_end[g], wire_play[g]) for g in fleet}
+            time.sleep(args.idle_s)  # what the links carry with nothing to send
+            c_idle = {g: hosts.counters(g) for g in fleet}
+            idle = {g: {k: v / args.idle_s for k, v in diff(c_idle[g], c_end[g]).items()}
+                    for g in fleet}
     finally:
-        wire = {}
-        if hosts is not None:
-            for g in fleet:
-                try:
-                    now_c = hosts.counters(g)
-                    wire[g] = {k: now_c[k] - wire0.get(g, {}).get(k, 0) for k in now_c}
-                except Exception as e:  # noqa: BLE001 - report what can be read
-                    log(f'{name}: counters of {g}: {e}')
         place.stop_all()
     report, _, _ = evaluate_recording(recording, world, run_dir)
     state = last_state(state_path)
     images = {g: sum(1 for line in (world / 'frames.csv').read_text().splitlines()[1:]
                      if line.split(',')[2] in vs) for g, vs in fleet.items()}
     r = Run(name, report, state, images, wire, outage, settled, time.monotonic() - t_start,
-            dead, nav_order(recording, fleet))
+            dead, nav_order(recording, fleet), startup, idle, wire_s)
     (run_dir / 'summary.json').write_text(json.dumps(r.__dict__, indent=2, default=str))
     return r
+
+
+def diff(a: Dict[str, int], b: Dict[str, int]) -> Dict[str, int]:
+    """Return the counters ``a`` less ``b``."""
+    return {k: a[k] - b.get(k, 0) for k in a}
 
 
 def nav_order(recording: Path, fleet: Dict[str, List[str]]) -> Dict[str, Any]:
@@ -467,22 +489,31 @@ def row(r: Run) -> str:
     m = s.get('mapper', {})
     published = sum(v.get('frames_processed', 0) for v in s.get('fm', {}).values())
     n = sum(r.images.values())
-    wire = '-'
-    if r.wire:
-        wire = ' / '.join(f'{r.wire[g]["tx_bytes"] / max(1, r.images[g]) / 1024:.0f}, '
-                          f'{r.wire[g]["rx_bytes"] / max(1, r.images[g]) / 1024:.0f}'
+    wire = idle = '-'
+    if r.wire and r.idle:
+        def per_image(g: str, k: str, less_idle: bool) -> str:
+            b = r.wire[g][k] - (r.idle[g][k] * r.wire_s if less_idle else 0.0)
+            return f'{max(0.0, b) / max(1, r.images[g]) / 1024:.0f}'
+
+        wire = ' / '.join(f'{per_image(g, "tx_bytes", False)}, {per_image(g, "rx_bytes", False)}'
+                          f' ({per_image(g, "tx_bytes", True)}, {per_image(g, "rx_bytes", True)})'
+                          for g in r.images)
+        idle = ' / '.join(f'{r.startup[g]["tx_bytes"] / 1024:.0f}, '
+                          f'{r.startup[g]["rx_bytes"] / 1024:.0f}; '
+                          f'{r.idle[g]["tx_bytes"] / 1024:.1f}, {r.idle[g]["rx_bytes"] / 1024:.1f}'
                           for g in r.images)
     return (f'| {r.name} | {n} | {num(get(rep, "estimated"), 0)} | '
             f'{num(get(rep, "registered"), 0)} | {num(get(rep, "aligned_error_m", "mean"))} | '
             f'{num(get(rep, "absolute_horizontal_m", "median"))} | {shares(rep)} | '
             f'{published} / {m.get("images_received", "-")} | '
-            f'{m.get("inputs_rejected", "-")} | {wire} |')
+            f'{m.get("inputs_rejected", "-")} | {wire} | {idle} |')
 
 
 HEADER = ('| run | images | posed | registered | aligned mean m | abs. horizontal median m | '
           'in 1/2/3 sigma % | images published by the front ends / taken by the mapper | '
-          'inputs the mapper refused (repeated included) | KiB per image out, in: ground host / '
-          'drone host |')
+          'inputs the mapper refused (repeated included) | KiB per image out, in (less the idle '
+          'rate): ground host / drone host | KiB out, in at start-up; KiB/s out, in idle: '
+          'ground / drone host |')
 
 
 def verdicts(runs: Dict[str, Run]) -> List[str]:
@@ -548,7 +579,7 @@ def run(args: argparse.Namespace) -> int:
                       zip(fleet.items(), next(iter(runs.values())).images.values()))
           + ')' if runs else '')
     print(HEADER)
-    print('|' + '---|' * 10)
+    print('|' + '---|' * 11)
     for r in runs.values():
         print(row(r))
     print('\nexpected sigma shares of a calibrated 2-D Gaussian: 39 / 86 / 99 %')

@@ -54,7 +54,7 @@ def test_fleet_over_three_hosts_rides_out_a_link_outage(three_hosts, tmp_path):
     fleet = multihost.groups(world)
     assert fleet == {'ground': ['ground0', 'ground1'], 'drones': ['drone0', 'drone1']}
     args = argparse.Namespace(out=tmp_path, features='sift+nn', rate=0.5, outage_at_s=4.0,
-                              outage_s=10.0, quiet_s=8.0, settle_s=120.0)
+                              outage_s=10.0, quiet_s=8.0, settle_s=120.0, idle_s=2.0)
     run = multihost.run_once('outage', world, fleet, args, three_hosts)
     logs = {p.name: p.read_text()[-1500:] for p in (tmp_path / 'run_outage').glob('*.log')}
     assert not run.dead, (run.dead, logs)
@@ -67,3 +67,6 @@ def test_fleet_over_three_hosts_rides_out_a_link_outage(three_hosts, tmp_path):
     assert run.report is not None and run.report['estimated'] >= 38, (run.report, logs)
     assert run.report['registered'] >= 15, run.report['registered']
     assert all(v['messages'] >= 8 and v['rising'] for v in run.nav.values()), run.nav
+    # the features crossed: each vehicle host sent more while mapping than while idle
+    for g in fleet:
+        assert run.wire[g]['tx_bytes'] > run.idle[g]['tx_bytes'] * run.wire_s, (g, run.wire)
