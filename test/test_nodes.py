@@ -129,42 +129,61 @@ def test_feature_matcher_keeps_a_bounded_number_of_images():
     assert len(seen) == 3 and seen.forgotten == 3
 
 
+def _features_at_datum_time(node):
+    """Return an ImageFeatures of the mapper's first vehicle with 100 keypoints."""
+    from cvdsfm_ros.msg import ImageFeatures
+    vehicle = node.vehicles.names[0]
+    msg = ImageFeatures()
+    msg.header.stamp.sec = 1_700_000_000
+    msg.image_id, msg.vehicle = f'{vehicle}/1700000000000000000', vehicle
+    msg.image_width, msg.image_height = 640, 480
+    msg.keypoints = np.random.default_rng(0).uniform(0, 400, 200).astype(np.float32).tolist()
+    return msg
+
+
+def _fix_at_datum(node, stamp):
+    """Return a NavSatFix 2 m above the mapper's datum, sigma 3 m across and 5 m up."""
+    from sensor_msgs.msg import NavSatFix
+    fix = NavSatFix()
+    fix.header.stamp = stamp
+    fix.latitude, fix.longitude, fix.altitude = (node.datum.lat_deg, node.datum.lon_deg,
+                                                 node.datum.alt_m + 2.0)
+    fix.position_covariance = [9.0, 0, 0, 0, 9.0, 0, 0, 0, 25.0]
+    fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
+    fix.status.status = 0  # STATUS_FIX
+    return fix
+
+
+def _placed_from_gps(node, image_id, deadline):
+    """End the mapper's wait for a prior of ``image_id``; return the image once it has one."""
+    import time
+    with node.lock:
+        node.gps_fallback[image_id] = (0.0, None)  # the wait for a prior is over
+    img = None
+    while time.monotonic() < deadline:
+        with node.lock:
+            img = node.mapper.images.get(image_id)
+            if img is not None and img.prior is not None:
+                break
+        time.sleep(0.1)
+    return img
+
+
 @pytest.mark.ros
 def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
     """An image without a cross-view prior is placed from the fix at its stamp, even a late one."""
     import time
-    from cvdsfm_ros.msg import ImageFeatures
-    from sensor_msgs.msg import NavSatFix
     from cvdsfm_ros.nodes.mapper import MapperNode
     node = MapperNode()
     try:
-        vehicle = node.vehicles.names[0]
-        msg = ImageFeatures()
-        msg.header.stamp.sec = 1_700_000_000
-        msg.image_id, msg.vehicle = f'{vehicle}/1700000000000000000', vehicle
-        msg.image_width, msg.image_height = 640, 480
-        msg.keypoints = np.random.default_rng(0).uniform(0, 400, 200).astype(np.float32).tolist()
+        msg = _features_at_datum_time(node)
         node._on_features(msg)  # no fix yet: the GPS prior can only be made later
         deadline = time.monotonic() + 20.0
         while msg.image_id not in node.gps_fallback and time.monotonic() < deadline:
             time.sleep(0.05)
         assert msg.image_id in node.gps_fallback
-        fix = NavSatFix()
-        fix.header.stamp = msg.header.stamp
-        fix.latitude, fix.longitude, fix.altitude = (node.datum.lat_deg, node.datum.lon_deg,
-                                                     node.datum.alt_m + 2.0)
-        fix.position_covariance = [9.0, 0, 0, 0, 9.0, 0, 0, 0, 25.0]
-        fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
-        fix.status.status = 0  # STATUS_FIX
-        assert node.fixes.add(vehicle, fix)
-        with node.lock:
-            node.gps_fallback[msg.image_id] = (0.0, None)  # the wait for a prior is over
-        while time.monotonic() < deadline:
-            with node.lock:
-                img = node.mapper.images.get(msg.image_id)
-                if img is not None and img.prior is not None:
-                    break
-            time.sleep(0.1)
+        assert node.fixes.add(msg.vehicle, _fix_at_datum(node, msg.header.stamp))
+        img = _placed_from_gps(node, msg.image_id, deadline)
         assert img is not None and img.prior is not None
         assert abs(img.prior.x_m) < 1.0 and abs(img.prior.y_m) < 1.0
     finally:
@@ -180,25 +199,14 @@ def test_mapper_takes_the_fix_a_front_end_sent_with_the_features(ros_context):
     mapper has already (the same stamp) is not stored twice.
     """
     import time
-    from sensor_msgs.msg import Imu, NavSatFix
+    from sensor_msgs.msg import Imu
 
-    from cvdsfm_ros.msg import ImageFeatures
     from cvdsfm_ros.nodes.mapper import MapperNode
     node = MapperNode()
     try:
-        vehicle = node.vehicles.names[0]
-        msg = ImageFeatures()
-        msg.header.stamp.sec = 1_700_000_000
-        msg.image_id, msg.vehicle = f'{vehicle}/1700000000000000000', vehicle
-        msg.image_width, msg.image_height = 640, 480
-        msg.keypoints = np.random.default_rng(0).uniform(0, 400, 200).astype(np.float32).tolist()
-        fix = NavSatFix()
-        fix.header.stamp = msg.header.stamp
-        fix.latitude, fix.longitude, fix.altitude = (node.datum.lat_deg, node.datum.lon_deg,
-                                                     node.datum.alt_m + 2.0)
-        fix.position_covariance = [9.0, 0, 0, 0, 9.0, 0, 0, 0, 25.0]
-        fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
-        fix.status.status = 0  # STATUS_FIX
+        msg = _features_at_datum_time(node)
+        vehicle = msg.vehicle
+        fix = _fix_at_datum(node, msg.header.stamp)
         heading = Imu()
         heading.header.stamp = msg.header.stamp
         heading.orientation.w = 1.0
@@ -212,14 +220,7 @@ def test_mapper_takes_the_fix_a_front_end_sent_with_the_features(ros_context):
         deadline = time.monotonic() + 20.0
         while msg.image_id not in node.gps_fallback and time.monotonic() < deadline:
             time.sleep(0.05)
-        with node.lock:
-            node.gps_fallback[msg.image_id] = (0.0, None)  # the wait for a prior is over
-        while time.monotonic() < deadline:
-            with node.lock:
-                img = node.mapper.images.get(msg.image_id)
-                if img is not None and img.prior is not None:
-                    break
-            time.sleep(0.1)
+        img = _placed_from_gps(node, msg.image_id, deadline)
         assert img is not None and img.prior is not None
         assert abs(img.prior.x_m) < 1.0 and abs(img.prior.y_m) < 1.0
     finally:
