@@ -100,7 +100,13 @@ def test_fix_buffer_takes_late_fixes_in_stamp_order_and_each_once():
     from cvdsfm_ros.nodes.fixes import FixBuffer, insert_in_order
     frame = LocalFrame(Datum(52.0, 5.0, 0.0))
     buf = FixBuffer(frame, ['drone0'], maxlen=4)
-    t0 = time.monotonic()  # a vehicle that never sent a fix: no waiting for one
+    # a vehicle that never sent a fix: its first images wait, later ones do not
+    from cvdsfm_ros.nodes.fixes import FIXLESS_WAITS
+    t0 = time.monotonic()
+    for _ in range(FIXLESS_WAITS):
+        assert buf.nearest('drone0', 10**9, 1.0, wait_s=0.1) is None
+    assert time.monotonic() - t0 >= 0.1 * FIXLESS_WAITS
+    t0 = time.monotonic()
     assert buf.nearest('drone0', 10**9, 1.0, wait_s=30.0) is None
     assert time.monotonic() - t0 < 15.0
 

@@ -48,6 +48,11 @@ def insert_in_order(buf: Deque[Any], item: Any) -> bool:
     return True
 
 
+# Waits for a fix that ended with none of the vehicle at all, after which its images stop
+# waiting for one (a vehicle without GPS would otherwise pay the wait on every image).
+FIXLESS_WAITS = 3
+
+
 class FixBuffer:
     """Recent fixes of each vehicle, converted to ENU once when they arrive (thread-safe).
 
@@ -65,6 +70,8 @@ class FixBuffer:
         self.default_sigma_m = float(default_sigma_m)
         self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
         self.cond = threading.Condition()
+        # per vehicle: waits that ended without any fix of it (see nearest)
+        self.fixless_waits: Dict[str, int] = collections.defaultdict(int)
 
     @classmethod
     def for_vehicles(cls, frame: LocalFrame, vehicles: Any,
@@ -102,14 +109,18 @@ class FixBuffer:
 
         With ``wait_s`` > 0 (call it off the executor thread) it first waits that long for a
         fix at or after the stamp, since a fix and an image of one instant may come in either
-        order; but not for a vehicle that has sent no fix yet (one without GPS would pay the
-        wait on every image).
+        order. A vehicle that has sent no fix through ``FIXLESS_WAITS`` such waits has no GPS
+        (or none yet) as far as its images go: they no longer wait until its first fix came.
         """
         deadline = time.monotonic() + wait_s
         with self.cond:
             buf = self.fixes.get(vehicle, collections.deque())
-            while buf and buf[-1].stamp_ns < stamp_ns and time.monotonic() < deadline:
+            if not buf and self.fixless_waits[vehicle] >= FIXLESS_WAITS:
+                return None
+            while (not buf or buf[-1].stamp_ns < stamp_ns) and time.monotonic() < deadline:
                 self.cond.wait(0.05)
+            if not buf and wait_s > 0:
+                self.fixless_waits[vehicle] += 1
             best = min(buf, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
         if best is None or abs(best.stamp_ns - stamp_ns) > max_age_s * 1e9:
             return None
