@@ -140,7 +140,8 @@ class CrossViewNodeConfig:
                                 min=0.0, max=50.0)
     service_m_per_px: float = _f(0.3, 'ground sampling asked of the tile_server',
                                  min=0.01, max=100.0)
-    fix_wait_s: float = _f(0.5, 'wait this long for the fix of an image\'s instant',
+    fix_wait_s: float = _f(0.5, 'wait this long for the fix of an image\'s instant (not '
+                           'once three of a vehicle\'s images found no fix of it at all)',
                            min=0.0, max=10.0)
     fix_max_age_s: float = _f(1.0, 'a fix this close in time to an image is its GPS',
                               min=0.0, max=60.0)
