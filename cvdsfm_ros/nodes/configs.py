@@ -256,8 +256,8 @@ class MapperNodeConfig:
                               'shutdown; 0: only at shutdown)', min=0.0, max=86400.0)
     load_dir: str = _f('', 'map folder to load at start and continue from (the node exits '
                        'with status 2 when it cannot be read)', read_only=True)
-    republish_wait_s: float = _f(5.0, 'after loading a map, its poses are published again once '
-                                 'CameraPose has a subscriber, or after this wait',
+    republish_wait_s: float = _f(5.0, 'after loading a map, its poses are published again a '
+                                 'second after CameraPose has a subscriber, or after this wait',
                                  min=0.0, max=600.0)
     use_gps: bool = _f(True, 'use NavSatFix as a weak prior where no cross-view prior arrives')
     prior_wait_s: float = _f(3.0, 'how long to wait for a cross-view prior before using GPS',

@@ -36,6 +36,10 @@ from cvdsfm_ros.nodes.nav_output import (NavGate, OdomBuffer, inflation_to_gate,
 from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cloud,
                                         ros_covariance, static_datum_transform)
 
+# After loading a map: how long after the first CameraPose subscriber matched the loaded poses
+# go out, so that the subscribers starting with it match too (within republish_wait_s).
+REPUBLISH_GRACE_S = 1.0
+
 
 class MapperNode(Node):
     """ROS wrapper of the core Mapper."""
@@ -148,6 +152,7 @@ class MapperNode(Node):
         self._republish_timer = None
         if self.cfg.load_dir and self.mapper is not None:
             self._republish_deadline = time.monotonic() + self.cfg.republish_wait_s
+            self._first_matched = None  # when the first CameraPose subscriber matched
             self._republish_timer = self.create_timer(0.2, self._republish_loaded)
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
             self.create_timer(self.cfg.save_period_s, self._request_save)
@@ -707,11 +712,19 @@ class MapperNode(Node):
             self.get_logger().warn(f'save_dir {save} held a map: moved it to {moved}')
 
     def _republish_loaded(self) -> None:
-        """Publish every pose of the loaded map once CameraPose has a subscriber (or in time)."""
+        """Publish every pose of the loaded map once CameraPose has subscribers (or in time).
+
+        The first subscriber to match is often one of the graph's own nodes (the
+        cross_view_prior's map poses); the others that start with it match within a moment,
+        so the poses go out ``REPUBLISH_GRACE_S`` after the first one matched.
+        """
         if self._republish_timer is None:
             return
-        if self.camera_pose_pub.get_subscription_count() == 0 and \
-                time.monotonic() < self._republish_deadline:
+        now = time.monotonic()
+        if self.camera_pose_pub.get_subscription_count() > 0 and self._first_matched is None:
+            self._first_matched = now
+        if now < self._republish_deadline and (
+                self._first_matched is None or now - self._first_matched < REPUBLISH_GRACE_S):
             return
         self.destroy_timer(self._republish_timer)
         self._republish_timer = None
