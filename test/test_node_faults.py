@@ -90,7 +90,7 @@ def test_feature_matcher_survives_every_bad_input_class(world):
     from cvdsfm_ros.nodes.common import RELIABLE_QOS
     datum_args, d = _datum_args(world)
     args = ['-p', 'preset:=sift+nn', '-p', 'vehicles.names:=[ground0,drone0]',
-            '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'queue_size:=3',
+            '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'queue_size:=5',
             '-p', 'status_period_s:=0.5']
     with running_node('cvdsfm_ros.nodes.feature_matcher', *datum_args, *args) as log:
         node = rclpy.create_node('faults_test')
