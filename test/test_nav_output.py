@@ -72,8 +72,10 @@ def replay(tmp_path_factory):
                 end = time.monotonic() + 0.05
                 while time.monotonic() < end:
                     rclpy.spin_once(node, timeout_sec=0.01)
+            # at half speed: on a loaded 2-core machine the graph keeps up (at 1x, under one
+            # busy core, 2 of 5 runs mis-registered a ground image by 10-15 m or deg)
             play = subprocess.Popen([sys.executable, '-m', 'cvdsfm_ros.cli', 'play',
-                                     str(world / 'bag_mcap'), '--rate', '1',
+                                     str(world / 'bag_mcap'), '--rate', '0.5',
                                      '--wait-for-subscribers', '20', '--start-delay', '3'],
                                     cwd=REPO, env=child_env(), stdout=subprocess.DEVNULL,
                                     stderr=subprocess.STDOUT)

@@ -166,7 +166,7 @@ def test_feature_matcher_survives_every_bad_input_class(world):
         flood_end = time.monotonic() + 4.0
         k = 0
         while time.monotonic() < flood_end:
-            noise = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+            noise = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
             flood_pub.publish(_image(noise, 'rgb8', next(flood_sec)))
             if time.monotonic() - last_good > 1.0:
                 m = _image(rgb[k % 4], 'rgb8', next(sec))
