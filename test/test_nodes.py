@@ -154,6 +154,14 @@ def _fix_at_datum(node, stamp):
     return fix
 
 
+def _waits_for_a_prior(node, image_id, deadline):
+    """Return whether the mapper put ``image_id`` among the images waiting for a prior."""
+    import time
+    while image_id not in node.gps_fallback and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return image_id in node.gps_fallback
+
+
 def _placed_from_gps(node, image_id, deadline):
     """End the mapper's wait for a prior of ``image_id``; return the image once it has one."""
     import time
@@ -179,9 +187,7 @@ def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
         msg = _features_at_datum_time(node)
         node._on_features(msg)  # no fix yet: the GPS prior can only be made later
         deadline = time.monotonic() + 20.0
-        while msg.image_id not in node.gps_fallback and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert msg.image_id in node.gps_fallback
+        assert _waits_for_a_prior(node, msg.image_id, deadline)
         assert node.fixes.add(msg.vehicle, _fix_at_datum(node, msg.header.stamp))
         img = _placed_from_gps(node, msg.image_id, deadline)
         assert img is not None and img.prior is not None
@@ -218,8 +224,7 @@ def test_mapper_takes_the_fix_a_front_end_sent_with_the_features(ros_context):
         node._take_sensors(vehicle, [fix], [heading])  # the same again: kept once
         assert len(node.fixes.fixes[vehicle]) == 1 and len(node.headings.buf[vehicle]) == 1
         deadline = time.monotonic() + 20.0
-        while msg.image_id not in node.gps_fallback and time.monotonic() < deadline:
-            time.sleep(0.05)
+        assert _waits_for_a_prior(node, msg.image_id, deadline)
         img = _placed_from_gps(node, msg.image_id, deadline)
         assert img is not None and img.prior is not None
         assert abs(img.prior.x_m) < 1.0 and abs(img.prior.y_m) < 1.0

@@ -191,6 +191,18 @@ def vehicle_topic(vehicle: str, name: str) -> str:
     return '/' + parts if vehicle.startswith('/') else parts
 
 
+def served_vehicles(serve: Any, vehicles: Any) -> set:
+    """Return the vehicles an instance serves: ``serve``, or all of ``vehicles.names`` if empty.
+
+    A name not in ``vehicles.names`` is a ConfigError (the node refuses to start).
+    """
+    served = set(serve or vehicles.names)
+    unknown = sorted(served - set(vehicles.names))
+    if unknown:
+        raise ConfigError(f'serve_vehicles: {", ".join(unknown)} not in vehicles.names')
+    return served
+
+
 def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: Any,
                               on_info: Callable[[str, Any], None],
                               on_image: Optional[Callable[[str, Any], None]] = None,

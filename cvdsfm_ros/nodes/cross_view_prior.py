@@ -20,7 +20,8 @@ from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.core.pipeline import PipelineConfig, estimate_prior
 from cvdsfm_ros.nodes.common import (PRIORS_QOS, RELIABLE_QOS, declare_config, image_id,
-                                     run_node, stamp_to_ns, subscribe_vehicle_sensors)
+                                     run_node, served_vehicles, stamp_to_ns,
+                                     subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import (CrossViewNodeConfig, DatumConfig, TerrainConfig,
                                       VehiclesConfig)
 from cvdsfm_ros.nodes.conversions import covariance3_to_list, tile_from_msg
@@ -48,10 +49,7 @@ class CrossViewPriorNode(Node):
                                                PRIORS_QOS)
         self.tile_client = self.create_client(GetTile, self.cfg.tile_service)
         self.kinds = self.vehicles.kind_of()
-        self.served = set(self.cfg.serve_vehicles or self.vehicles.names)
-        unknown = sorted(self.served - set(self.vehicles.names))
-        if unknown:
-            raise ConfigError(f'serve_vehicles: {", ".join(unknown)} not in vehicles.names')
+        self.served = served_vehicles(self.cfg.serve_vehicles, self.vehicles)
         self.inputs = VehicleInputs(self.get_logger(), self.vehicles, self.frame)
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings

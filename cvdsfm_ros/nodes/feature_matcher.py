@@ -18,7 +18,7 @@ from rclpy.node import Node
 from cvdsfm_ros.core.config import ConfigError
 from cvdsfm_ros.core.geodesy import Datum, LocalFrame
 from cvdsfm_ros.nodes.common import (FEATURES_QOS, MATCHES_QOS, RELIABLE_QOS, declare_config,
-                                     image_id, run_node, stamp_to_ns,
+                                     image_id, run_node, served_vehicles, stamp_to_ns,
                                      subscribe_vehicle_sensors)
 from cvdsfm_ros.nodes.configs import (DatumConfig, FeatureMatcherNodeConfig, TerrainConfig,
                                       VehiclesConfig)
@@ -103,10 +103,7 @@ class FeatureMatcher(Node):
         self.rejects, self.errors = self.inputs.rejects, self.inputs.errors
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.kinds = self.vehicles.kind_of()
-        self.served = set(self.cfg.serve_vehicles or self.vehicles.names)
-        unknown = sorted(self.served - set(self.vehicles.names))
-        if unknown:
-            raise ConfigError(f'serve_vehicles: {", ".join(unknown)} not in vehicles.names')
+        self.served = served_vehicles(self.cfg.serve_vehicles, self.vehicles)
         try:
             from cvdsfm_ros.core.features import FeatureConfig, get_pipeline
             from cvdsfm_ros.core.features.config import PairConfig
