@@ -159,15 +159,22 @@ def test_feature_matcher_survives_every_bad_input_class(world):
         send_bad('image: zero stamp', _image(rgb[0], 'rgb8', 0))
         send_bad('image: repeated stamp', _image(rgb[1], 'rgb8', min(good)))
         send_good(_image(rgb[1], 'rgb8', 50))  # older than all: a late image
-        # a 100 Hz flood of noise on the other vehicle while good images keep coming
+        # a flood of noise on the other vehicle, bursts of 4 frames, while good images keep
+        # coming: for 4 s at least, and on until the flooded stream's queue overflowed (how
+        # fast that comes depends on the machine and on what the transport loses)
         rng = np.random.default_rng(0)
-        flood_sec = iter(range(5000, 6000))
-        last_good = time.monotonic()
-        flood_end = time.monotonic() + 4.0
+        noise = [rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for _ in range(4)]
+        flood_sec = iter(range(5000, 10000))
+        last_good = start = time.monotonic()
         k = 0
-        while time.monotonic() < flood_end:
-            noise = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
-            flood_pub.publish(_image(noise, 'rgb8', next(flood_sec)))
+
+        def flooded():
+            return 'drone0' in diag.values.get('dropped_by_stream', '')
+
+        while time.monotonic() < start + 4.0 or \
+                (not flooded() and time.monotonic() < start + 30.0):
+            for frame in noise:
+                flood_pub.publish(_image(frame, 'rgb8', next(flood_sec)))
             if time.monotonic() - last_good > 1.0:
                 m = _image(rgb[k % 4], 'rgb8', next(sec))
                 good[m.header.stamp.sec] = m
