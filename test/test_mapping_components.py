@@ -81,6 +81,42 @@ def test_store_and_projection_factors_are_one_relation(run):
             assert f.keys == (s.by_idx[f.data['img']].key, ga.landmark_key(f.data['lm']))
 
 
+def test_projection_table_and_bulk_values_match_the_specs(run):
+    """The array view of the projection specs and of the estimate say what the specs say."""
+    _, m = run
+    s = m.state
+    g = s.graph
+    ids = g.store.proj.ids()
+    want = sorted(i for i, f in g.specs.items() if f.kind == 'proj')
+    assert ids.tolist() == want and len(want) > 1000
+    t = g.store.proj
+    for i in want[::97]:
+        f = g.specs[i]
+        assert (int(t.pose_key[i]), int(t.landmark_key[i])) == f.keys
+        assert int(t.img[i]) == f.data['img'] and t.uv[i].tolist() == list(f.data['uv'])
+    pkeys, poses, lkeys, points = ga.poses_and_points(g.estimate)
+    assert len(pkeys) + len(lkeys) == g.estimate.size()
+    for k, T in list(zip(pkeys, poses))[::5]:
+        np.testing.assert_allclose(T, g.pose(int(k)), atol=1e-12)
+    for k, X in list(zip(lkeys, points))[::101]:
+        np.testing.assert_array_equal(X, g.point(int(k)))
+    # the table's errors are those of each spec's own pose, landmark and camera
+    errs = triangulation.reprojection_errors(s, ids)
+    for k in range(0, len(ids), 211):
+        f = g.specs[int(ids[k])]
+        P = projection_matrix(s.K(s.by_idx[f.data['img']]), g.pose(f.keys[0]))  # noqa: N806
+        x = P @ np.r_[g.point(f.keys[1]), 1.0]
+        assert errs[k] == pytest.approx(np.linalg.norm(x[:2] / x[2] - f.data['uv']), abs=1e-9)
+    with pytest.raises(KeyError):
+        triangulation.reprojection_errors(s, [int(ids[-1]) + 10 ** 7])
+    # removing a spec takes it out of the table, a rebuild (store cleared) keeps the rest
+    store = type(g.store)()
+    for i in want[:3]:
+        store.put(i, g.specs[i], 0)
+    store.remove([want[1]])
+    assert store.proj.ids().tolist() == [want[0], want[2]]
+
+
 def test_pose_variables_are_the_registered_images(run):
     """One stable key per image; no variable of an image that is not registered (no orphan)."""
     _, m = run
@@ -260,3 +296,30 @@ def test_a_measured_attitude_sets_the_tilt_of_a_prior_only_pose():
         assert abs(pitch - want_pitch) < 0.5 and abs(roll - want_roll) < 0.5
         assert np.degrees(pf.kind_nominal(s, img)[1]) == pytest.approx(want_sigma)
         assert abs(np.degrees(pr.wrap(pr.camera_yaw(img.T_fixed[:3, :3]) - 0.3))) < 0.5
+
+
+def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
+    """Past global_update_post_updates_max_poses a global update runs no extra iSAM2 steps."""
+    from cvdsfm_ros.core.mapping import updates
+    from cvdsfm_ros.core.mapping.graph import Graph
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
+    seen, inside = [], []
+    graph_flush, global_flush = Graph.flush, updates.flush
+
+    def graph_spy(self, iterations=0):
+        if inside:
+            seen.append((self.num_isam_poses(), iterations))
+        return graph_flush(self, iterations)
+
+    def global_spy(s):
+        inside.append(1)
+        try:
+            return global_flush(s)
+        finally:
+            inside.pop()
+
+    monkeypatch.setattr(Graph, 'flush', graph_spy)
+    monkeypatch.setattr(updates, 'flush', global_spy)
+    feed(Mapper(MapperConfig(global_update_post_updates_max_poses=10)), prob)
+    assert {it for n, it in seen if n <= 10} == {1}
+    assert {it for n, it in seen if n > 10} == {0}

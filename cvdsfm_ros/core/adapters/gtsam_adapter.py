@@ -202,6 +202,29 @@ def values(items: Dict[int, object]) -> gtsam.Values:
     return v
 
 
+def poses_and_points(vals: gtsam.Values):
+    """All poses and landmarks of Values as arrays, in key order (one C++ pass each).
+
+    Returns (pose keys (n,) uint64, poses (n, 4, 4), landmark keys (m,) uint64, points (m, 3)).
+    Where Values holds other variables of those types, the arrays come key by key instead.
+    """
+    keys = np.array([int(k) for k in vals.keys()], dtype=np.uint64)
+    top = keys >> np.uint64(56)
+    pkeys, lkeys = keys[top == np.uint64(_POSE_CHR)], keys[top == np.uint64(ord('l'))]
+    p12 = np.asarray(gtsam.utilities.extractPose3(vals)).reshape(-1, 12)
+    xyz = np.asarray(gtsam.utilities.extractPoint3(vals)).reshape(-1, 3)
+    if len(p12) == len(pkeys):
+        T = np.zeros((len(pkeys), 4, 4))  # noqa: N806
+        T[:, :3, :3] = p12[:, :9].reshape(-1, 3, 3)
+        T[:, :3, 3] = p12[:, 9:]
+        T[:, 3, 3] = 1.0
+    else:
+        T = np.stack([matrix(vals.atPose3(int(k))) for k in pkeys]).reshape(-1, 4, 4)  # noqa
+    if len(xyz) != len(lkeys):
+        xyz = np.array([vals.atPoint3(int(k)) for k in lkeys], dtype=float).reshape(-1, 3)
+    return pkeys, T, lkeys, xyz
+
+
 def value_of(vals: gtsam.Values, key: int):
     """Read a pose (Pose3) or landmark ((3,) array) from Values."""
     if is_pose_key(key):
@@ -211,18 +234,22 @@ def value_of(vals: gtsam.Values, key: int):
 
 def batch_lm(g: gtsam.NonlinearFactorGraph, init: gtsam.Values, max_iterations: int,
              relative_tol: float = 1e-5, lambda_initial: float = 1e-5,
-             lambda_max: float = 1e5, info: Optional[dict] = None) -> gtsam.Values:
+             lambda_max: float = 1e5, info: Optional[dict] = None,
+             damped: Optional[Iterable[int]] = None) -> gtsam.Values:
     """Levenberg-Marquardt as gtsam does it (lambda x 10 / 10, plain damping); optimized Values.
 
     Written out instead of gtsam.LevenbergMarquardtOptimizer because that optimizer keeps its
     Values in C++, so each CustomFactor evaluation copies all of them into Python (see
     :func:`linearization_point_view`); here every Values is a Python object. Raises what
-    gtsam raises. ``info``, when given, receives 'iterations' and 'error'.
+    gtsam raises. ``info``, when given, receives 'iterations' and 'error'. ``damped`` (default:
+    all) are the variables that get the damping term: variables held by tight priors need
+    none, and leaving them out saves a factor each per trial step.
     """
     x = gtsam.Values(init)
     err = g.error(x)
     zero = x.zeroVectors()
-    dims = {k: zero.dim(k) for k in x.keys()}
+    keys = x.keys() if damped is None else [k for k in damped if x.exists(k)]
+    dims = {k: zero.dim(k) for k in keys}
     lam = lambda_initial
     info = {} if info is None else info
     info.update(iterations=0, error=err)

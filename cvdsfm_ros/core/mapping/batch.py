@@ -36,7 +36,7 @@ def refine_local(g: Graph, pose_keys: Iterable[int], max_iterations: int) -> Non
                            else ga.point_prior(k, v, 1e-4))
     fg = ga.graph(factors)
     try:
-        result = ga.batch_lm(fg, vals, max_iterations)
+        result = ga.batch_lm(fg, vals, max_iterations, damped=var)
         marg = gtsam.Marginals(fg, result)
         for k in var:
             g.estimate.update(k, ga.value_of(result, k))

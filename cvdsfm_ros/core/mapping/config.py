@@ -144,6 +144,10 @@ class MapperConfig:
     local_refine_iterations: int = _f(5, 'LM iterations of that local refinement', 1)
     global_update_post_updates: int = _f(1, 'extra iSAM2 update() calls after a global update '
                                             '(the new variables arrive locally refined)', 0)
+    global_update_post_updates_max_poses: int = _f(
+        300, 'those extra calls run while iSAM2 holds up to this many poses; in a larger map '
+             'a global update brings a few percent of it, locally refined, and they cost more '
+             'than the update itself (idle steps still relinearize everything)', 0)
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')

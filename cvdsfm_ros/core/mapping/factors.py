@@ -76,6 +76,45 @@ class FactorBuilder:
         raise ValueError(f'unknown factor kind {s.kind!r}')
 
 
+class ProjectionTable:
+    """The projection specs' keys, images and pixels as arrays indexed by spec id.
+
+    A map-wide check (every observation after a global update) reads them as arrays instead
+    of walking the specs one by one.
+    """
+
+    def __init__(self) -> None:
+        """Create an empty table."""
+        self.pose_key = np.zeros(0, np.uint64)
+        self.landmark_key = np.zeros(0, np.uint64)
+        self.img = np.zeros(0, np.int64)
+        self.uv = np.zeros((0, 2))
+        self.alive = np.zeros(0, bool)
+
+    def put(self, i: int, s: FactorSpec) -> None:
+        """Record projection spec ``i``."""
+        if i >= len(self.alive):
+            n = max(2 * len(self.alive), i + 1, 1024)
+            for name in ('pose_key', 'landmark_key', 'img', 'uv', 'alive'):
+                old = getattr(self, name)
+                new = np.zeros((n,) + old.shape[1:], old.dtype)
+                new[:len(old)] = old
+                setattr(self, name, new)
+        self.pose_key[i], self.landmark_key[i] = s.keys[0], s.keys[1]
+        self.img[i] = s.data['img']
+        self.uv[i] = s.data['uv']
+        self.alive[i] = True
+
+    def drop(self, i: int) -> None:
+        """Forget spec ``i``."""
+        if i < len(self.alive):
+            self.alive[i] = False
+
+    def ids(self) -> np.ndarray:
+        """Return the ids of the projection specs held, ascending."""
+        return np.flatnonzero(self.alive)
+
+
 class FactorStore:
     """The specs of a graph by id, with the keys they touch and their iSAM2 factor slots."""
 
@@ -85,6 +124,7 @@ class FactorStore:
         self.slot_of: Dict[int, int] = {}  # spec id -> iSAM2 factor index (-1: deferred)
         self.keys_of: Dict[int, Set[int]] = {}  # key -> spec ids
         self.num_proj: Dict[int, int] = {}  # pose key -> number of projection specs
+        self.proj = ProjectionTable()
         self.next_id = 0
 
     def add(self, s: FactorSpec, slot: int) -> int:
@@ -102,6 +142,7 @@ class FactorStore:
             self.keys_of.setdefault(k, set()).add(i)
         if s.kind == 'proj':
             self.num_proj[s.keys[0]] = self.num_proj.get(s.keys[0], 0) + 1
+            self.proj.put(i, s)
         return i
 
     def remove(self, ids) -> None:
@@ -114,10 +155,12 @@ class FactorStore:
                     self.keys_of.get(k, set()).discard(i)
                 if s.kind == 'proj':
                     self.num_proj[s.keys[0]] = self.num_proj.get(s.keys[0], 1) - 1
+                    self.proj.drop(i)
 
     def clear(self) -> None:
         """Forget every spec (ids keep counting up)."""
         self.specs, self.slot_of, self.keys_of, self.num_proj = {}, {}, {}, {}
+        self.proj = ProjectionTable()
 
     def of(self, key: int) -> List[int]:
         """Spec ids of the factors touching a key, sorted."""

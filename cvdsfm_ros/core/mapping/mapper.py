@@ -365,7 +365,7 @@ class Mapper:
         key = s.reproj_state()
         if s.reproj_cache is not None and s.reproj_cache[0] == key:
             return s.reproj_cache[1]
-        errs = reprojection_errors(s, [i for i, f in s.graph.specs.items() if f.kind == 'proj'])
+        errs = reprojection_errors(s, s.graph.store.proj.ids())
         errs = errs[np.isfinite(errs)]
         value = float(np.mean(errs)) if len(errs) else float('nan')
         s.reproj_cache = (key, value)

@@ -12,7 +12,7 @@ and after each global update (all); a landmark left with one observation is reti
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Set, Tuple
+from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 
@@ -167,14 +167,14 @@ def filter_all_landmarks(s: MapState) -> float:
 
     Returns the mean reprojection error (px) of the observations kept.
     """
-    sids = [i for i, f in s.graph.specs.items() if f.kind == 'proj']
+    sids = s.graph.store.proj.ids()
     errs, removed = filter_observations(s, sids)
-    kept = np.array([e for i, e in zip(sids, errs) if i not in removed])
+    kept = errs[~np.isin(sids, np.fromiter(removed, np.int64, len(removed)))]
     kept = kept[np.isfinite(kept)]
     return float(np.mean(kept)) if len(kept) else float('nan')
 
 
-def filter_observations(s: MapState, sids: List[int]) -> Tuple[np.ndarray, Set[int]]:
+def filter_observations(s: MapState, sids: Sequence[int]) -> Tuple[np.ndarray, Set[int]]:
     """Drop those of the projection specs ``sids`` with a large reprojection error.
 
     A pose keeps at least ``min_pnp_inliers // 2`` observations; a landmark left with fewer
@@ -184,9 +184,9 @@ def filter_observations(s: MapState, sids: List[int]) -> Tuple[np.ndarray, Set[i
     c, g = s.cfg, s.graph
     bad: Dict[int, List[int]] = {}  # lm -> bad spec ids
     errs = reprojection_errors(s, sids)
-    for sid, e in zip(sids, errs):
-        if e > c.max_reproj_px:
-            bad.setdefault(g.specs[sid].data['lm'], []).append(sid)
+    for k in np.flatnonzero(errs > c.max_reproj_px):
+        sid = int(sids[k])
+        bad.setdefault(g.specs[sid].data['lm'], []).append(sid)
     if not bad:
         return errs, set()
     n_pose: Dict[int, int] = {}
@@ -216,23 +216,27 @@ def filter_observations(s: MapState, sids: List[int]) -> Tuple[np.ndarray, Set[i
     return errs, set(remove)
 
 
-def reprojection_errors(s: MapState, sids: List[int]) -> np.ndarray:
+def reprojection_errors(s: MapState, sids: Sequence[int]) -> np.ndarray:
     """Reprojection errors (px) of projection specs, vectorized (inf behind the camera)."""
-    if not sids:
+    if not len(sids):
         return np.zeros(0)
     g = s.graph
-    specs = [g.specs[i] for i in sids]
-    pkeys = sorted({f.keys[0] for f in specs})
-    lkeys = sorted({f.keys[1] for f in specs})
-    imgs = sorted({f.data['img'] for f in specs})
-    prow = {k: r for r, k in enumerate(pkeys)}
-    lrow = {k: r for r, k in enumerate(lkeys)}
-    irow = {k: r for r, k in enumerate(imgs)}
-    T = np.stack([g.pose(k) for k in pkeys])[[prow[f.keys[0]] for f in specs]]  # noqa: N806
-    X = np.stack([g.point(k) for k in lkeys])[[lrow[f.keys[1]] for f in specs]]  # noqa: N806
-    K = np.stack([s.K(s.by_idx[i]) for i in imgs])  # noqa: N806
-    K = K[[irow[f.data['img']] for f in specs]]  # noqa: N806
-    uv = np.array([f.data['uv'] for f in specs], dtype=float).reshape(-1, 2)
+    table, ids = g.store.proj, np.asarray(sids, dtype=np.int64)
+    if ids.max() >= len(table.alive) or not table.alive[ids].all():
+        raise KeyError('reprojection_errors: not all of these are projection specs held')
+    pk, lk = table.pose_key[ids], table.landmark_key[ids]
+    im, uv = table.img[ids], table.uv[ids]
+    pkeys, prow = np.unique(pk, return_inverse=True)
+    lkeys, lrow = np.unique(lk, return_inverse=True)
+    if 4 * (len(pkeys) + len(lkeys)) >= g.estimate.size():  # most of the map: one pass
+        all_p, poses, all_l, points = ga.poses_and_points(g.estimate)
+        poses, points = poses[np.searchsorted(all_p, pkeys)], points[np.searchsorted(all_l, lkeys)]
+    else:
+        poses = np.stack([g.pose(int(k)) for k in pkeys])
+        points = np.stack([g.point(int(k)) for k in lkeys])
+    T, X = poses[prow], points[lrow]  # noqa: N806
+    imgs, inv = np.unique(im, return_inverse=True)
+    K = np.stack([s.K(s.by_idx[int(i)]) for i in imgs])[inv]  # noqa: N806
     Xc = np.einsum('nji,nj->ni', T[:, :3, :3], X - T[:, :3, 3])  # noqa: N806
     z = Xc[:, 2]
     with np.errstate(divide='ignore', invalid='ignore'):

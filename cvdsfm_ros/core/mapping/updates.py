@@ -5,6 +5,13 @@ map held, and iSAM2 takes the new images' factors in one update once they reach
 ``global_update_fraction`` of its images, or at an idle step (see :mod:`.graph`). The map
 moved then: every observation is checked again, images that failed against the old map get
 another try and landmarks that only now reproject together (e.g. two pieces) may merge.
+
+The extra iSAM2 steps after a global update (``global_update_post_updates``) run only in maps
+of up to ``global_update_post_updates_max_poses`` poses: in the throughput bench they were more
+than half of the global updates' time from 400 images on, and leaving them out there changed
+the mean position error by 0.01 m at most (0.08-0.10 m either way); in small maps, where one global
+update carries one or two images, they matter (without them the ``small`` world's aerial yaw
+median rose from 1.1 to 5.5 deg).
 """
 
 from __future__ import annotations
@@ -28,7 +35,10 @@ def flush(s: MapState) -> bool:
     The check gives the mean reprojection error of the map (kept in ``s.reproj_cache``).
     """
     s.covs.forget_deferred(s.graph)
-    flushed = s.graph.flush(s.cfg.global_update_post_updates)
+    post = s.cfg.global_update_post_updates
+    if s.graph.num_isam_poses() > s.cfg.global_update_post_updates_max_poses:
+        post = 0
+    flushed = s.graph.flush(post)
     s.sync_if_rebuilt()
     if flushed:
         s.reproj_cache = (s.reproj_state(), tri.filter_all_landmarks(s))
