@@ -693,6 +693,45 @@ def test_joint_marginals_between_passes_err_on_the_large_side():
     assert np.median(ratios) < 2.0
 
 
+def test_past_the_joint_pass_limit_the_last_pass_stays(monkeypatch):
+    """Once the map outgrows joint_marginals_max_poses, poses keep the last pass's marginals.
+
+    Their covariances (or the deferred ones carried) still err on the large side, and iSAM2
+    is asked pose by pose only for poses without either: a few, not every published pose.
+    """
+    from cvdsfm_ros.core.mapping.graph import Graph
+    prob = make_problem(n_ground=45, n_aerial=12, n_points=3000, seed=3)
+    m = Mapper(MapperConfig(global_update_fraction=0.1, joint_marginals_max_poses=20,
+                            joint_marginals_every_update_max_poses=0))
+    g = m.graph
+    asked, ratios, checking = [], [], []
+    marginal = Graph.marginal
+
+    def counted(self, key):
+        if not checking:
+            asked.append(key)
+        return marginal(self, key)
+
+    def check(res: StepResult) -> None:
+        checking.append(1)
+        for i, r in res.changed.items():
+            key = m.images[i].key
+            if r.mode != 'registered' or g.is_deferred(key) or r.cov6 is None:
+                continue
+            exact = ga.pose_cov_to_ros(g.marginal(key), r.T_map_cam[:3, :3])
+            ratios.append(np.trace(r.cov6[:3, :3]) / np.trace(exact[:3, :3]))
+        checking.pop()
+
+    monkeypatch.setattr(Graph, 'marginal', counted)
+    feed(m, prob, on_step=check)
+    assert m.status()['registered'] >= 0.9 * len(prob.images)
+    assert g.num_isam_poses() > 40 and m.state.covs.num_dense_passes >= 1
+    ratios = np.array(ratios)
+    assert len(ratios) > 100
+    assert np.mean(ratios >= 0.98) >= 0.95, np.sort(ratios)[:10]
+    assert len(set(asked)) <= 10, len(set(asked))
+
+
 def test_steps_with_new_input_do_not_relinearize_everything(monkeypatch):
     """A step that placed nothing relinearizes everything (settle) only when idle.
 

@@ -154,8 +154,10 @@ class MapperConfig:
     joint_marginals_max_poses: int = _f(1000, 'with deferred updates: the marginals of all '
                                               'poses in one pass after each global update, up '
                                               'to this many poses (two dense (6 n)^2 '
-                                              'matrices; beyond it, or 0: iSAM2 pose by pose, '
-                                              'refreshed as below)', 0, read_only=True)
+                                              'matrices; beyond it the last pass stays and '
+                                              'poses new since keep their deferred covariance; '
+                                              '0: iSAM2 pose by pose, refreshed as below)', 0,
+                                              read_only=True)
     joint_marginals_growth: float = _f(0.25, 'that pass runs again once the poses in iSAM2 grew '
                                              'by this fraction since the last one (or after a '
                                              'rebuild); between passes a pose keeps its last '

@@ -15,7 +15,10 @@ rebuild, or once the poses in iSAM2 grew by ``dense_growth`` since the last pass
 passes a pose keeps the marginal of the last one, and a pose that joined iSAM2 since keeps
 the covariance it was published with while deferred (given the map, plus the map's own
 there): both only shrink as the map gains images, so the published covariance errs on the
-large side until the next pass.
+large side until the next pass. Once the map outgrows ``dense_max_poses`` the last pass
+stays: its poses keep their marginals and the poses that joined since keep their deferred
+covariances (again on the large side); only a pose with neither is asked of iSAM2. Dropping
+them all at that point had every pose asked of iSAM2 one by one, seconds per global update.
 """
 
 from __future__ import annotations
@@ -82,10 +85,13 @@ class CovarianceCache:
             theta = g.theta_view
             keys = [int(k) for k in theta.keys()]
             poses = [k for k in keys if ga.is_pose_key(k)]
-            self._dense = ((g.version, g.num_rebuilds, len(poses)),
-                           self._dense_marginals(g, keys, poses))
-            self.carried.clear()
-            self.num_dense_passes += 1
+            values = self._dense_marginals(g, keys, poses)
+            if values is not None:
+                self.carried.clear()
+                self.num_dense_passes += 1
+            elif self._dense[1] is not None:  # too many poses now: the last pass stays
+                values = self._dense[1]
+            self._dense = ((g.version, g.num_rebuilds, len(poses)), values)
         if self._dense[1] is not None and key in self._dense[1]:
             return self._dense[1][key]
         return self.carried.get(key)
