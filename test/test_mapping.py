@@ -661,6 +661,18 @@ def test_deferred_global_updates_match_plain_isam2():
         assert np.allclose(j, m, rtol=1e-6, atol=1e-9 * np.abs(m).max())
 
 
+def _published_over_isam2(m: Mapper, res: StepResult) -> list:
+    """Trace ratios, published position covariance over iSAM2's marginal, of a step's poses."""
+    g, out = m.graph, []
+    for i, r in res.changed.items():
+        key = m.images[i].key
+        if r.mode != 'registered' or g.is_deferred(key) or r.cov6 is None:
+            continue
+        exact = ga.pose_cov_to_ros(g.marginal(key), r.T_map_cam[:3, :3])
+        out.append(np.trace(r.cov6[:3, :3]) / np.trace(exact[:3, :3]))
+    return out
+
+
 def test_joint_marginals_between_passes_err_on_the_large_side():
     """The marginal pass runs once the map grew by a fraction, not at every update.
 
@@ -670,16 +682,10 @@ def test_joint_marginals_between_passes_err_on_the_large_side():
     prob = make_problem(n_ground=45, n_aerial=12, n_points=3000, seed=3)
     m = Mapper(MapperConfig(global_update_fraction=0.1, joint_marginals_growth=0.5,
                             joint_marginals_every_update_max_poses=0))
-    g = m.graph
     ratios = []
 
     def check(res: StepResult) -> None:
-        for i, r in res.changed.items():
-            key = m.images[i].key
-            if r.mode != 'registered' or g.is_deferred(key) or r.cov6 is None:
-                continue
-            exact = ga.pose_cov_to_ros(g.marginal(key), r.T_map_cam[:3, :3])
-            ratios.append(np.trace(r.cov6[:3, :3]) / np.trace(exact[:3, :3]))
+        ratios.extend(_published_over_isam2(m, res))
 
     feed(m, prob, on_step=check)
     st = m.status()
@@ -714,12 +720,7 @@ def test_past_the_joint_pass_limit_the_last_pass_stays(monkeypatch):
 
     def check(res: StepResult) -> None:
         checking.append(1)
-        for i, r in res.changed.items():
-            key = m.images[i].key
-            if r.mode != 'registered' or g.is_deferred(key) or r.cov6 is None:
-                continue
-            exact = ga.pose_cov_to_ros(g.marginal(key), r.T_map_cam[:3, :3])
-            ratios.append(np.trace(r.cov6[:3, :3]) / np.trace(exact[:3, :3]))
+        ratios.extend(_published_over_isam2(m, res))
         checking.pop()
 
     monkeypatch.setattr(Graph, 'marginal', counted)
