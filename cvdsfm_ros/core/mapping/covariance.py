@@ -89,7 +89,7 @@ class CovarianceCache:
             if values is not None:
                 self.carried.clear()
                 self.num_dense_passes += 1
-            elif self._dense[1] is not None:  # too many poses now: the last pass stays
+            elif self._dense[1] is not None:  # too many poses, or it failed: the last one stays
                 values = self._dense[1]
             self._dense = ((g.version, g.num_rebuilds, len(poses)), values)
         if self._dense[1] is not None and key in self._dense[1]:
