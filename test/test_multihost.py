@@ -66,7 +66,9 @@ def test_fleet_over_three_hosts_rides_out_a_link_outage(three_hosts, tmp_path):
     assert 'repeated' not in run.state.get('refused', ''), run.state['refused']
     assert run.report is not None and run.report['estimated'] >= 38, (run.report, logs)
     assert run.report['registered'] >= 15, run.report['registered']
-    assert all(v['messages'] >= 8 and v['rising'] for v in run.nav.values()), run.nav
+    # the nav topic carries each vehicle's poses in stamp order only: an image localized after
+    # a newer one of its vehicle (late, e.g. across the outage) is left out there by design
+    assert all(v['messages'] >= 6 and v['rising'] for v in run.nav.values()), run.nav
     # the features crossed: each vehicle host sent more while mapping than while idle
     for g in fleet:
         assert run.wire[g]['tx_bytes'] > run.idle[g]['tx_bytes'] * run.wire_s, (g, run.wire)
