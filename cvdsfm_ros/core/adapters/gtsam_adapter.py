@@ -31,7 +31,7 @@ def landmark_key(lm: int) -> int:
     return gtsam.symbol('l', lm)
 
 
-_POSE_CHR = ord('x')
+_POSE_CHR, _LANDMARK_CHR = ord('x'), ord('l')  # the symbols' characters (the keys' top byte)
 
 
 def is_pose_key(key: int) -> bool:
@@ -210,7 +210,7 @@ def poses_and_points(vals: gtsam.Values):
     """
     keys = np.array([int(k) for k in vals.keys()], dtype=np.uint64)
     top = keys >> np.uint64(56)
-    pkeys, lkeys = keys[top == np.uint64(_POSE_CHR)], keys[top == np.uint64(ord('l'))]
+    pkeys, lkeys = keys[top == np.uint64(_POSE_CHR)], keys[top == np.uint64(_LANDMARK_CHR)]
     p12 = np.asarray(gtsam.utilities.extractPose3(vals)).reshape(-1, 12)
     xyz = np.asarray(gtsam.utilities.extractPoint3(vals)).reshape(-1, 3)
     if len(p12) == len(pkeys):
