@@ -27,7 +27,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -181,10 +181,33 @@ def _load_synthetic(root: Path) -> Dataset:
     rows = _read_csv(root / 'frames.csv', ('name', 'kind', 'vehicle', 'stamp_ns', 'gt_e_m',
                                            'gt_n_m', 'gt_u_m'))
     frames = [_synthetic_frame(r, root / 'frames.csv') for r in rows]
+    _set_mount_pitch(frames, world.get('vehicles'), wj)
     sat = root / str(world.get('satellite', 'satellite.tif'))
     return Dataset(name=str(world.get('name', root.name)), root=root, datum=datum,
                    frames=frames, images_dir=root / str(world.get('images_dir', 'images')),
                    ortho_path=sat if sat.is_file() else None)
+
+
+def _set_mount_pitch(frames: List[Frame], vehicles: Any, path: Path) -> None:
+    """Give each frame its vehicle's nominal camera pitch from world.json's mounts."""
+    from cvdsfm_ros.core.frames import mount_pitch_down_deg
+    if not isinstance(vehicles, dict):
+        return
+    pitch: Dict[str, float] = {}
+    for name, v in vehicles.items():
+        rpy = v.get('camera_mount_rpy_deg') if isinstance(v, dict) else None
+        if rpy is None:
+            continue
+        try:
+            vals = [float(x) for x in rpy]
+            if len(vals) != 3 or not all(math.isfinite(x) for x in vals):
+                raise ValueError(f'{len(vals)} values')
+        except (TypeError, ValueError) as e:
+            raise DatasetError(f'{path}: vehicles.{name}.camera_mount_rpy_deg must be three '
+                               f'finite angles ({e})') from None
+        pitch[name] = mount_pitch_down_deg(vals)
+    for f in frames:
+        f.mount_pitch_down_deg = pitch.get(f.vehicle)
 
 
 def _synthetic_frame(r: Dict[str, str], path: Path) -> Frame:

@@ -66,6 +66,7 @@ class ImageInput:
     pitch_deg: Optional[float] = None  # gimbal / IMU: optical-axis elevation (-90 = nadir)
     roll_deg: Optional[float] = None
     camera_height_m: Optional[float] = None  # above the ground under it (ground vehicles)
+    mount_pitch_down_deg: Optional[float] = None  # the mount's nominal pitch (not measured)
 
 
 def crop_request(centre_xy: Optional[np.ndarray], sigma_m: Optional[float], m_per_px: float,
@@ -204,19 +205,37 @@ class LocalizationPipeline:
         # per image: seconds from the start of its processing to its first pose
         self.latency_s: Dict[Any, float] = {}
         self._arrived_s: Dict[Any, float] = {}
+        self._vehicle_stamp: Dict[Any, tuple] = {}  # image id -> (vehicle, stamp)
+        self._map_pitch: Dict[str, tuple] = {}  # vehicle -> (stamp, pitch) of its newest pose
         self.last_frontend: Optional[tuple] = None  # (features, estimate) of the last image
 
     def cross_view(self, item: ImageInput) -> Any:
-        """Estimate the cross-view prior of one image (None without raster or estimator)."""
+        """Estimate the cross-view prior of one image (None without raster or estimator).
+
+        A ground image's bird's-eye view is made with its measured tilt, else the pitch of its
+        vehicle's newest pose in the map, else its mount's (as the ``cross_view_prior`` node
+        does), and with its camera height above the ground.
+        """
         if self.estimator is None:
             return None
+        from cvdsfm_ros.core.crossview.ground import view_pitch_rad
         use = self.cfg.use_gps and item.gps_enu_m is not None
+        height = self._altitude_agl(item) if item.kind == 'aerial' else self._camera_height(item)
+        pitch = view_pitch_rad(item.pitch_deg, self._map_pitch.get(item.vehicle, (0, None))[1],
+                               item.mount_pitch_down_deg)
         return estimate_prior(
             self.estimator, lambda c, s: crop_for(self.raster, c, s, self.cfg), item.image,
             item.intrinsics, item.kind,
             np.asarray(item.gps_enu_m[:2], float) if use else None,
             item.gps_sigma_m if use else None, item.heading_rad, item.heading_sigma_rad,
-            self._altitude_agl(item))
+            height, pitch)
+
+    def _camera_height(self, item: ImageInput) -> float:
+        """Return a ground camera's height above the ground: given, else the configured one."""
+        for h in (item.camera_height_m, item.altitude_agl_m):
+            if h is not None and h > 0:
+                return float(h)
+        return float(self.mapper.cfg.ground_camera_height_m)
 
     def _altitude_agl(self, item: ImageInput) -> Optional[float]:
         """Return a drone's height above the terrain: its own, else its used GPS over it."""
@@ -239,6 +258,7 @@ class LocalizationPipeline:
         from cvdsfm_ros.core.mapping import ImageObservation
         t0 = time.perf_counter()
         self._arrived_s.setdefault(item.image_id, t0)
+        self._vehicle_stamp[item.image_id] = (item.vehicle, int(item.stamp_ns))
         K = item.intrinsics.K if item.intrinsics is not None else None  # noqa: N806
         fi = self.front.image(item.image_id, item.vehicle, item.kind, item.image, K, None,
                               item.heading_rad, self._attitude(item), features)
@@ -249,7 +269,8 @@ class LocalizationPipeline:
             image_id=item.image_id, vehicle=item.vehicle, kind=item.kind,
             stamp_ns=item.stamp_ns, intrinsics=item.intrinsics, width_px=w, height_px=h,
             keypoints=fi.keypoints, altitude_agl_m=item.altitude_agl_m,
-            pitch_down_deg=None if item.pitch_deg is None else -float(item.pitch_deg),
+            pitch_down_deg=item.mount_pitch_down_deg if item.pitch_deg is None
+            else -float(item.pitch_deg),
             roll_deg=item.roll_deg, attitude_measured=item.pitch_deg is not None))
         t0 = time.perf_counter()
         if estimate is None:
@@ -288,9 +309,13 @@ class LocalizationPipeline:
         return result
 
     def _step(self) -> Any:
+        from cvdsfm_ros.core.crossview.ground import pitch_down_of
         result = self.mapper.step()
         now = time.perf_counter()
-        for image_id in result.changed:
+        for image_id, pose in result.changed.items():
+            vehicle, stamp_ns = self._vehicle_stamp.get(image_id, (None, 0))
+            if vehicle is not None and stamp_ns >= self._map_pitch.get(vehicle, (-1, None))[0]:
+                self._map_pitch[vehicle] = (stamp_ns, pitch_down_of(pose.T_map_cam[:3, :3]))
             if image_id not in self.latency_s and image_id in self._arrived_s:
                 self.latency_s[image_id] = now - self._arrived_s[image_id]
         return result
@@ -312,7 +337,7 @@ class LocalizationPipeline:
         if item.kind == 'aerial':
             height = self._altitude_agl(item)
         else:
-            height = item.camera_height_m or self.mapper.cfg.ground_camera_height_m
+            height = self._camera_height(item)
         if height is None:
             return None
         return Attitude(float(item.pitch_deg), float(item.roll_deg or 0.0), float(height))

@@ -82,6 +82,8 @@ class Frame:
     pitch_deg: Optional[float] = None
     roll_deg: Optional[float] = None
     camera_height_m: Optional[float] = None
+    # The camera mount's nominal pitch below the horizon on a level body (not a measurement).
+    mount_pitch_down_deg: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:

@@ -94,9 +94,9 @@ class VehiclesConfig:
         """Return the camera's pitch below the horizon on a level body, None without mounts."""
         if not self.camera_mount_rpy_deg:
             return None
-        import math
-        z = self.mount(vehicle)[:3, 2]  # the optical axis in the body frame
-        return math.degrees(math.asin(max(-1.0, min(1.0, -float(z[2])))))
+        from cvdsfm_ros.core.frames import mount_pitch_down_deg
+        i = self.names.index(vehicle)
+        return mount_pitch_down_deg(self.camera_mount_rpy_deg[3 * i:3 * i + 3] or (0.0, 0.0, 0.0))
 
     def mount(self, vehicle: str) -> Any:
         """Return ``T_base_optical`` (4x4) of a vehicle's camera."""
@@ -155,8 +155,9 @@ class CrossViewNodeConfig:
                                    'mapper pose', min=0.0, max=500.0)
     map_pose_yaw_rate_deg_s: float = _f(20.0, 'yaw uncertainty growth per second since the '
                                         'mapper pose', min=0.0, max=720.0)
-    pitch_from_map: bool = _f(True, 'ground camera pitch from the mapper pose (gravity as the map '
-                              'sees it) instead of crossview.ground.pitch_deg, once there is one')
+    pitch_from_map: bool = _f(True, 'ground camera pitch from the vehicle\'s newest mapper pose '
+                              'when the IMU does not measure the tilt (else the mount\'s, else '
+                              'crossview.ground.pitch_deg)')
     queue_size: int = _f(4, 'images waiting for estimation before the oldest is dropped',
                          min=1, max=1000)
     aerial_estimator: str = _f('aerial_homography', 'estimator for drone images',

@@ -146,6 +146,7 @@ class CrossViewPriorNode(Node):
         return tile_from_msg(res.tile)
 
     def _process(self, item: Any) -> None:
+        from cvdsfm_ros.core.crossview.ground import view_pitch_rad
         from cvdsfm_ros.core.features.imageio import decode_compressed, decode_ros_image
         from cvdsfm_ros.msg import CrossViewPrior
         vehicle, msg = item
@@ -171,7 +172,12 @@ class CrossViewPriorNode(Node):
         elif fix is None and coarse is not None and np.isfinite(coarse.sigma_yaw_rad) and \
                 coarse.sigma_yaw_rad < math.pi / 2:
             heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
-        pitch = self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None
+        if kind != 'aerial':  # the camera's height above the road, as the mapper takes it
+            altitude = self.terrain.camera_height_m
+        pitch = view_pitch_rad(
+            None if compass is None else compass.elevation_deg,
+            self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None,
+            self.vehicles.pitch_down_deg(vehicle))
         est = estimate_prior(self.estimators[kind], self._tile, image,
                              self.inputs.intrinsics.get(vehicle), kind, gps_xy, sigma,
                              heading_rad=heading, heading_sigma_rad=heading_sigma,

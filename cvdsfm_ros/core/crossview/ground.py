@@ -31,6 +31,30 @@ _EPS = 1e-6
 _MIN_STD = 0.5
 
 
+def pitch_down_of(R_map_cam: np.ndarray) -> float:  # noqa: N803
+    """Return the optical axis' angle below the horizon (rad) of a camera-to-map rotation."""
+    return float(np.arcsin(np.clip(-float(np.asarray(R_map_cam)[2, 2]), -1.0, 1.0)))
+
+
+def view_pitch_rad(measured_elevation_deg: Optional[float] = None,
+                   map_pitch_down_rad: Optional[float] = None,
+                   nominal_pitch_down_deg: Optional[float] = None) -> Optional[float]:
+    """Return the pitch below the horizon a ground image's bird's-eye view is made with.
+
+    In this order: the measured tilt (IMU, gimbal: the optical axis' elevation, -90 = nadir),
+    the vehicle's newest pose in the map, the camera mount's nominal pitch; None (the
+    estimator's ``pitch_deg``) when none is known. The offline pipeline and the
+    ``cross_view_prior`` node both take it from here.
+    """
+    if measured_elevation_deg is not None and math.isfinite(measured_elevation_deg):
+        return math.radians(-float(measured_elevation_deg))
+    if map_pitch_down_rad is not None and math.isfinite(map_pitch_down_rad):
+        return float(map_pitch_down_rad)
+    if nominal_pitch_down_deg is not None and math.isfinite(nominal_pitch_down_deg):
+        return math.radians(float(nominal_pitch_down_deg))
+    return None
+
+
 def ground_to_image(de_m: np.ndarray, dn_m: np.ndarray, yaw_rad: float, height_m: float,
                     pitch_rad: float, intr: Intrinsics) -> Tuple[np.ndarray, np.ndarray,
                                                                  np.ndarray]:
@@ -125,9 +149,34 @@ class GroundBevEstimator:
         ``altitude_m``: camera height above the ground; ``pitch_rad``: pitch below the horizon
         (from gravity or the map); each falls back to the config when not given.
         """
-        cfg = self.config
         if image is None or image.ndim != 3 or image.shape[2] != 3:
             raise CrossViewError('image must be HxWx3 RGB uint8')
+        best = None
+        for range_m in self.ranges_m():
+            est = self._estimate_range(image, intrinsics, tile, range_m, gps_xy_m, gps_sigma_m,
+                                       heading_rad, heading_sigma_rad, altitude_m, pitch_rad)
+            if best is None or (est.valid and (not best.valid or est.extras.get('margin', 0.0)
+                                               > best.extras.get('margin', 0.0))):
+                best = est
+        return best
+
+    def ranges_m(self) -> Tuple[float, ...]:
+        """BEV ranges tried: the configured one, and the shorter one when set.
+
+        Far ground is where a ground image is least faithful (low grazing angle, anything
+        standing on the ground smeared along the ray); on real texture a shorter view is often
+        the one that matches, on sharp texture the longer one finds more.
+        """
+        cfg = self.config
+        short = cfg.bev_short_range_m
+        if 0.0 < short < cfg.bev_range_m:
+            return (cfg.bev_range_m, max(short, cfg.bev_near_m + 1.0))
+        return (cfg.bev_range_m,)
+
+    def _estimate_range(self, image, intrinsics, tile, range_m, gps_xy_m, gps_sigma_m,
+                        heading_rad, heading_sigma_rad, altitude_m,
+                        pitch_rad) -> CrossViewEstimate:
+        cfg = self.config
         h_img, w_img = image.shape[:2]
         intr = intrinsics or Intrinsics.default_for(w_img, h_img)
         cam_h = float(altitude_m) if altitude_m else cfg.camera_height_m
@@ -136,7 +185,7 @@ class GroundBevEstimator:
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         tile_gray = cv2.cvtColor(tile.image, cv2.COLOR_RGB2GRAY)
         # Translation window in tile pixels.
-        half = int(math.ceil(cfg.bev_range_m / s))
+        half = int(math.ceil(range_m / s))
         if gps_xy_m is None:
             center = np.array([(tile.size_px[0] - 1) / 2.0, (tile.size_px[1] - 1) / 2.0])
             rad = max(tile.size_px) // 2
@@ -164,7 +213,7 @@ class GroundBevEstimator:
         yaws = self._yaw_hypotheses(heading_rad, heading_sigma_rad)
         scores = []
         for yaw in yaws:
-            bev, ok = render_bev(gray, intr, yaw, cam_h, pitch, s, cfg.bev_range_m,
+            bev, ok = render_bev(gray, intr, yaw, cam_h, pitch, s, range_m,
                                  cfg.bev_near_m)
             feats, m = _features(bev, ok, cfg.blur_px)
             if m.sum() < 50:
@@ -173,7 +222,9 @@ class GroundBevEstimator:
             sc = np.mean([masked_ncc(sf, tf, m) for sf, tf in zip(sat_feats, feats)], axis=0)
             scores.append(sc)
         vol = np.stack(scores)  # (yaw, dy, dx)
-        return self._summarize(vol, yaws, region.shape, (r0, c0), half, tile)
+        est = self._summarize(vol, yaws, region.shape, (r0, c0), half, tile)
+        est.extras['bev_range_m'] = float(range_m)
+        return est
 
     def _yaw_hypotheses(self, heading_rad, heading_sigma_rad) -> np.ndarray:
         cfg = self.config
