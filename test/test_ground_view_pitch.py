@@ -70,10 +70,10 @@ def test_pipeline_gives_the_ground_estimator_tilt_and_height():
         return rec.calls[-1]
 
     got = ask(pitch_deg=-19.0, camera_height_m=1.75, mount_pitch_down_deg=5.0)
-    assert got['pitch_rad'] == pytest.approx(math.radians(19.0))
+    assert got['pitch_rad'] == pytest.approx(math.radians(19.0)) and got['pitch_measured']
     assert got['altitude_m'] == pytest.approx(1.75)
     got = ask(mount_pitch_down_deg=5.0)
-    assert got['pitch_rad'] == pytest.approx(math.radians(5.0))
+    assert got['pitch_rad'] == pytest.approx(math.radians(5.0)) and not got['pitch_measured']
     assert got['altitude_m'] == pytest.approx(pipe.mapper.cfg.ground_camera_height_m)
     # once the vehicle has a pose in the map, its pitch stands in for the mount's
     pipe._vehicle_stamp['old'] = ('ground0', 1)
@@ -117,3 +117,14 @@ def test_dev_set_ground_views_get_estimates_that_beat_gps():
     assert n == 25
     assert len(err) >= 10, f'{len(err)} of {n} ground views with an estimate'
     assert np.median(err) <= 2.0 and np.median(err) < 0.75 * np.median(gps_err), (err, gps_err)
+
+
+def test_an_unmeasured_pitch_makes_only_the_shorter_view():
+    """Check: both views for a measured pitch, the shorter alone for a nominal or map one."""
+    from cvdsfm_ros.core.crossview.config import GroundConfig
+    from cvdsfm_ros.core.crossview.ground import GroundBevEstimator
+    est = GroundBevEstimator(GroundConfig(bev_range_m=20.0, bev_short_range_m=12.0))
+    assert est.ranges_m(True) == (20.0, 12.0)
+    assert est.ranges_m(False) == (12.0,)
+    off = GroundBevEstimator(GroundConfig(bev_range_m=20.0, bev_short_range_m=0.0))
+    assert off.ranges_m(False) == (20.0,)

@@ -100,7 +100,7 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
                    heading_sigma_rad: Optional[float] = None,
                    altitude_m: Optional[float] = None,
                    pitch_rad: Optional[float] = None,
-                   min_tile_valid_fraction: float = 0.02) -> Any:
+                   min_tile_valid_fraction: float = 0.02, pitch_measured: bool = False) -> Any:
     """Run a cross-view estimator on one image; ``get_tile(centre_xy, sigma)`` cuts the crop.
 
     A crop wholly off the raster (:class:`~cvdsfm_ros.core.tiles.OffRasterError`) or with less
@@ -128,7 +128,7 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
     return estimator.estimate(image, intr, tile, kind, gps_xy_m=gps_xy_m,
                               gps_sigma_m=gps_sigma_m, heading_rad=heading_rad,
                               heading_sigma_rad=heading_sigma_rad, altitude_m=altitude_m,
-                              pitch_rad=pitch_rad)
+                              pitch_rad=pitch_rad, pitch_measured=pitch_measured)
 
 
 def prior_observation(image_id: str, estimate: Any) -> Optional[Any]:
@@ -228,7 +228,7 @@ class LocalizationPipeline:
             item.intrinsics, item.kind,
             np.asarray(item.gps_enu_m[:2], float) if use else None,
             item.gps_sigma_m if use else None, item.heading_rad, item.heading_sigma_rad,
-            height, pitch)
+            height, pitch, pitch_measured=item.pitch_deg is not None)
 
     def _camera_height(self, item: ImageInput) -> float:
         """Return a ground camera's height above the ground: given, else the configured one."""

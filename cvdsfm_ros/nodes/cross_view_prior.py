@@ -178,10 +178,12 @@ class CrossViewPriorNode(Node):
             None if compass is None else compass.elevation_deg,
             self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None,
             self.vehicles.pitch_down_deg(vehicle))
+        measured = compass is not None and compass.elevation_deg is not None
         est = estimate_prior(self.estimators[kind], self._tile, image,
                              self.inputs.intrinsics.get(vehicle), kind, gps_xy, sigma,
                              heading_rad=heading, heading_sigma_rad=heading_sigma,
-                             altitude_m=altitude, pitch_rad=pitch)
+                             altitude_m=altitude, pitch_rad=pitch,
+                             pitch_measured=measured)
         out = CrossViewPrior()
         out.header.stamp = msg.header.stamp
         out.header.frame_id = self.datum.map_frame

@@ -2,10 +2,12 @@
 
 Estimators are chosen by name from :data:`ESTIMATORS`; each has
 ``estimate(image, intrinsics, tile, kind, gps_xy_m=None, gps_sigma_m=None, heading_rad=None,
-heading_sigma_rad=None, altitude_m=None, pitch_rad=None) -> CrossViewEstimate``
-(``pitch_rad``: the camera's pitch below the horizon when known, e.g. from gravity or the map;
-used by ground estimators in place of their configured pitch). The training-free estimators
-are the defaults (:data:`DEFAULT_FOR_KIND`); 'auto' dispatches on the image kind.
+heading_sigma_rad=None, altitude_m=None, pitch_rad=None, pitch_measured=True) ->
+CrossViewEstimate`` (``pitch_rad``: the camera's pitch below the horizon when known, e.g. from
+gravity or the map, used by ground estimators in place of their configured pitch;
+``pitch_measured`` False: it is a nominal value or the map's, not a measurement). The
+training-free estimators are the defaults (:data:`DEFAULT_FOR_KIND`); 'auto' dispatches on the
+image kind.
 """
 
 from __future__ import annotations

@@ -268,10 +268,11 @@ class AerialHomographyEstimator:
                  heading_rad: Optional[float] = None,
                  heading_sigma_rad: Optional[float] = None,
                  altitude_m: Optional[float] = None,
-                 pitch_rad: Optional[float] = None) -> CrossViewEstimate:
+                 pitch_rad: Optional[float] = None,
+                 pitch_measured: bool = True) -> CrossViewEstimate:
         """Register a drone image against the tile; see :class:`CrossViewEstimate`.
 
-        ``pitch_rad`` is not used: the tilt comes from the homography.
+        ``pitch_rad`` and ``pitch_measured`` are not used: the tilt comes from the homography.
         """
         cfg = self.config
         name = f'{NAME}/{self.backend}'

@@ -68,8 +68,9 @@ class GroundConfig:
     pitch_deg: float = _f(0.0, 'camera pitch, positive looking down', -45.0, 89.0)
     bev_range_m: float = _f(20.0, 'farthest ground distance projected into the BEV',
                             2.0, 500.0)
-    bev_short_range_m: float = _f(12.0, 'a second, shorter BEV is also tried (the more distinct '
-                                  'peak wins); 0 or >= bev_range_m: off', 0.0, 500.0)
+    bev_short_range_m: float = _f(12.0, 'shorter BEV, tried beside bev_range_m (the more distinct '
+                                  'peak wins), alone when the pitch is not measured; 0: off',
+                                  0.0, 500.0)
     bev_near_m: float = _f(2.0, 'nearest ground distance projected', 0.0, 100.0)
     yaw_step_deg: float = _f(2.0, 'yaw search step', 0.1, 45.0)
     yaw_search_sigmas: float = _f(3.0, 'yaw window = heading +- this many sigmas', 0.5, 10.0)

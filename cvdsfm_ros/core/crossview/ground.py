@@ -143,16 +143,20 @@ class GroundBevEstimator:
                  heading_rad: Optional[float] = None,
                  heading_sigma_rad: Optional[float] = None,
                  altitude_m: Optional[float] = None,
-                 pitch_rad: Optional[float] = None) -> CrossViewEstimate:
+                 pitch_rad: Optional[float] = None,
+                 pitch_measured: bool = True) -> CrossViewEstimate:
         """Register a ground image against the tile.
 
         ``altitude_m``: camera height above the ground; ``pitch_rad``: pitch below the horizon
         (from gravity or the map); each falls back to the config when not given.
+        ``pitch_measured`` False (a nominal pitch, or another image's in the map): only the
+        shorter view is made, as a pitch error moves far ground most.
         """
         if image is None or image.ndim != 3 or image.shape[2] != 3:
             raise CrossViewError('image must be HxWx3 RGB uint8')
         best = None
-        for range_m in self.ranges_m():
+        measured = pitch_measured and pitch_rad is not None
+        for range_m in self.ranges_m(measured):
             est = self._estimate_range(image, intrinsics, tile, range_m, gps_xy_m, gps_sigma_m,
                                        heading_rad, heading_sigma_rad, altitude_m, pitch_rad)
             if best is None or (est.valid and (not best.valid or est.extras.get('margin', 0.0)
@@ -160,17 +164,20 @@ class GroundBevEstimator:
                 best = est
         return best
 
-    def ranges_m(self) -> Tuple[float, ...]:
-        """BEV ranges tried: the configured one, and the shorter one when set.
+    def ranges_m(self, pitch_measured: bool = True) -> Tuple[float, ...]:
+        """Return the BEV ranges to try: both, or the shorter alone for an unmeasured pitch.
 
         Far ground is where a ground image is least faithful (low grazing angle, anything
         standing on the ground smeared along the ray); on real texture a shorter view is often
-        the one that matches, on sharp texture the longer one finds more.
+        the one that matches, on sharp texture the longer one finds more. A pitch error of
+        ``d`` rad moves ground at distance ``r`` by about ``r^2 d / h``: 1 deg at 2 m height is
+        1.3 m at 12 m and 3.5 m at 20 m.
         """
         cfg = self.config
         short = cfg.bev_short_range_m
         if 0.0 < short < cfg.bev_range_m:
-            return (cfg.bev_range_m, max(short, cfg.bev_near_m + 1.0))
+            short = max(short, cfg.bev_near_m + 1.0)
+            return (cfg.bev_range_m, short) if pitch_measured else (short,)
         return (cfg.bev_range_m,)
 
     def _estimate_range(self, image, intrinsics, tile, range_m, gps_xy_m, gps_sigma_m,

@@ -215,8 +215,8 @@ class LearnedEstimator:
     @torch.no_grad()
     def estimate(self, image, intrinsics, tile: Tile, kind: str = 'ground', gps_xy_m=None,
                  gps_sigma_m=None, heading_rad=None, heading_sigma_rad=None,
-                 altitude_m=None, pitch_rad=None) -> CrossViewEstimate:
-        """Register a ground image against the tile with the network (``pitch_rad`` unused)."""
+                 altitude_m=None, pitch_rad=None, pitch_measured=True) -> CrossViewEstimate:
+        """Register a ground image against the tile with the network (the pitch is unused)."""
         cfg = self.config
         h, w = image.shape[:2]
         intr = intrinsics or Intrinsics.default_for(w, h)
