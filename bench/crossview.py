@@ -64,9 +64,12 @@ def run_set(ds, kind: str, gps_noise_m: float, seed: int, ground_cfg=None) -> Di
         except TileError:
             continue
         t0 = time.perf_counter()
+        measured = f.pitch_deg is not None  # the gimbal / IMU tilt, as the pipeline takes it
         r = est.estimate(img, f.intrinsics, tile, kind, gps_xy_m=gps, gps_sigma_m=sg,
                          heading_rad=f.heading_rad, heading_sigma_rad=f.heading_sigma_rad
-                         or math.radians(20), altitude_m=_height(ds, f))
+                         or math.radians(20), altitude_m=_height(ds, f),
+                         pitch_rad=math.radians(-f.pitch_deg) if measured else None,
+                         pitch_measured=measured)
         dt = time.perf_counter() - t0
         yaw_gt = yaw_of_rotation(f.T_map_cam[:3, :3]) if f.T_map_cam is not None \
             else f.heading_rad
@@ -88,6 +91,8 @@ def run_set(ds, kind: str, gps_noise_m: float, seed: int, ground_cfg=None) -> Di
 def _height(ds, f):
     if f.kind == AERIAL:
         return f.altitude_agl_m
+    if f.camera_height_m is not None:
+        return f.camera_height_m
     if f.T_map_cam is not None:
         return float(f.T_map_cam[2, 3]) - float(getattr(ds, 'ground_height_m', 0.0) or 0.0)
     return None
