@@ -41,7 +41,7 @@ def _prior_tuple(p) -> Optional[tuple]:
         return None
     return (p.x_m, p.y_m, p.yaw_rad, np.round(np.asarray(p.covariance), 12).tolist(),
             p.confidence, None if p.gps_enu_m is None else np.asarray(p.gps_enu_m).tolist(),
-            None if p.gps_sigma_m is None else np.asarray(p.gps_sigma_m).tolist())
+            None if p.gps_sigma_m is None else np.asarray(p.gps_sigma_m).tolist(), p.from_gps)
 
 
 @pytest.fixture(scope='module')
@@ -487,3 +487,26 @@ def test_node_state_goes_with_the_map(saved, tmp_path):
     with pytest.raises(ConfigError, match='holds no map'):
         with _mapper_node(f'save_dir:={tmp_path / "other"}'):
             pass
+
+
+def test_a_gps_fix_counts_once_in_a_prior_only_pose():
+    """Check: an image placed from its GPS alone publishes the fix's sigma, not 1/sqrt(2) of it.
+
+    The GPS fallback prior carried the fix in its x/y/yaw factor and again in the GPS factor:
+    the published sigma was 3 / sqrt(2) = 2.12 m for a 3 m fix, over-confident by 41%.
+    """
+    from cvdsfm_ros.core.mapping import ImageObservation
+    from cvdsfm_ros.core.types import Intrinsics
+    m = Mapper(MapperConfig())
+    intr = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    m.add_image(ImageObservation('g', 'ground0', 'ground', 1, intr, 64, 48, np.zeros((0, 2))))
+    m.add_prior(gps_prior_observation('g', np.array([10.0, -4.0, 2.0]), 3.0, 0.5, 0.1))
+    for _ in range(MapperConfig().prior_only_after_steps + 1):
+        m.step()
+    assert m.state.geo
+    pose = m.pose('g', with_covariance=True)
+    assert pose is not None and pose.mode == 'prior_only'
+    np.testing.assert_allclose(pose.T_map_cam[:2, 3], [10.0, -4.0], atol=1e-6)
+    sigma = np.sqrt(np.diag(pose.cov6)[:2])
+    np.testing.assert_allclose(sigma, 3.0, rtol=0.05)
+    assert np.sqrt(pose.cov6[5, 5]) < 0.5  # the heading still holds the yaw (pi without it)

@@ -158,7 +158,7 @@ def gps_prior_observation(image_id: str, gps_enu_m: Optional[np.ndarray],
     return PriorObservation(image_id=image_id, x_m=float(gps_enu_m[0]), y_m=float(gps_enu_m[1]),
                             yaw_rad=yaw, covariance=cov, confidence=0.5,
                             gps_enu_m=np.asarray(gps_enu_m, float),
-                            gps_sigma_m=np.array([s, s, 2.0 * s]))
+                            gps_sigma_m=np.array([s, s, 2.0 * s]), from_gps=True)
 
 
 def attach_gps(prior: Any, gps_enu_m: Optional[np.ndarray], gps_sigma_m: Optional[float]) -> Any:

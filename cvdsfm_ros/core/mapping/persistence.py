@@ -60,7 +60,7 @@ def prior_to_json(p: Optional[PriorObservation]) -> Optional[dict]:
     if p is None:
         return None
     return {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad, 'cov': np.asarray(p.covariance).tolist(),
-            'confidence': p.confidence, 'gps': _arr(p.gps_enu_m),
+            'confidence': p.confidence, 'gps': _arr(p.gps_enu_m), 'from_gps': p.from_gps,
             'gps_sigma': None if p.gps_sigma_m is None else
             np.atleast_1d(np.asarray(p.gps_sigma_m, float)).tolist()}
 
@@ -70,7 +70,8 @@ def prior_from_json(image_id, d: Optional[dict]) -> Optional[PriorObservation]:
     if d is None:
         return None
     return PriorObservation(image_id, d['x'], d['y'], d['yaw'], np.array(d['cov'], float),
-                            d['confidence'], _from(d['gps']), _from(d['gps_sigma']))
+                            d['confidence'], _from(d['gps']), _from(d['gps_sigma']),
+                            bool(d.get('from_gps', False)))
 
 
 def save(s: MapState, pending_priors, pending_matches, poses: Dict[Hashable, PoseResult],

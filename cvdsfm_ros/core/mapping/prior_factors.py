@@ -25,6 +25,9 @@ from cvdsfm_ros.core.types import AERIAL
 # z sigma of the weak prior of an image whose own GPS altitude is the only height known: its
 # GPS factor sets z alone (the weak prior keeps roll and pitch)
 FREE_Z_SIGMA_M = 1e4
+# x/y variance of the x/y/yaw factor of a prior that is the GPS fix itself: its GPS factor
+# holds the position, this one only the heading
+GPS_XY_FREE_VAR_M2 = 1e8
 
 
 def terrain_sample(s: MapState, img: ImageRecord) -> None:
@@ -118,6 +121,8 @@ def prior_specs(s: MapState, img: ImageRecord, key: int,
     w = pr.prior_weight(c.alpha, img.n_map_matches)
     if c.lambda_t > 0 and not img.prior_outlier:
         cov = p.covariance / (c.lambda_t * w)
+        if p.from_gps and p.gps_enu_m is not None and p.gps_sigma_m is not None:
+            cov = np.diag([GPS_XY_FREE_VAR_M2, GPS_XY_FREE_VAR_M2, cov[2, 2]])
         specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
                                                    'cov': cov.tolist()}))
     if p.gps_enu_m is not None and p.gps_sigma_m is not None:

@@ -83,6 +83,9 @@ class PriorObservation:
     confidence: float = 1.0
     gps_enu_m: Optional[np.ndarray] = None
     gps_sigma_m: Optional[np.ndarray] = None
+    # x/y are the GPS fix itself (no cross-view estimate): the position is then the GPS
+    # factor's alone, and the x/y/yaw factor holds only the heading (else the fix counted twice)
+    from_gps: bool = False
 
 
 @dataclass
