@@ -111,9 +111,17 @@ def weak_specs(s: MapState, img: ImageRecord, key: int, xy=None) -> List[FactorS
                                           'z_sigma': z_sigma})]
 
 
-def prior_specs(s: MapState, img: ImageRecord, key: int,
-                neighbors: List[ImageRecord]) -> List[FactorSpec]:
-    """x/y/yaw prior (weighted), GPS, relative yaw and motion to prior-holding neighbours."""
+def prior_specs(s: MapState, img: ImageRecord, key: int, neighbors: List[ImageRecord],
+                alone: bool = False) -> List[FactorSpec]:
+    """x/y/yaw prior (weighted), GPS, relative yaw and motion to prior-holding neighbours.
+
+    ``alone``: the image's own problem (a prior-only image). A GPS fallback prior then counts
+    its fix once, in the GPS factor, and its x/y/yaw factor holds only the heading. In the map
+    the fix stays in both (the x/y/yaw factor down-weighted by the image's matches): with it
+    once there, ground-only map pieces drifted in scale along the road (small world online:
+    one piece's images 9 m behind to 20 m ahead; default world offline 1.32 m against 0.96 m
+    aligned mean), as the GPS alone did not pull them back.
+    """
     c, p = s.cfg, img.prior
     specs: List[FactorSpec] = []
     if p is None:
@@ -121,7 +129,7 @@ def prior_specs(s: MapState, img: ImageRecord, key: int,
     w = pr.prior_weight(c.alpha, img.n_map_matches)
     if c.lambda_t > 0 and not img.prior_outlier:
         cov = p.covariance / (c.lambda_t * w)
-        if p.from_gps and p.gps_enu_m is not None and p.gps_sigma_m is not None:
+        if alone and p.from_gps and p.gps_enu_m is not None and p.gps_sigma_m is not None:
             cov = np.diag([GPS_XY_FREE_VAR_M2, GPS_XY_FREE_VAR_M2, cov[2, 2]])
         specs.append(FactorSpec('xy_yaw', (key,), {'x': p.x_m, 'y': p.y_m, 'yaw': p.yaw_rad,
                                                    'cov': cov.tolist()}))

@@ -83,8 +83,8 @@ class PriorObservation:
     confidence: float = 1.0
     gps_enu_m: Optional[np.ndarray] = None
     gps_sigma_m: Optional[np.ndarray] = None
-    # x/y are the GPS fix itself (no cross-view estimate): the position is then the GPS
-    # factor's alone, and the x/y/yaw factor holds only the heading (else the fix counted twice)
+    # x/y are the GPS fix itself (no cross-view estimate): placed from its priors alone, the
+    # image's position is then the GPS factor's, and the x/y/yaw factor holds only the heading
     from_gps: bool = False
 
 
