@@ -363,7 +363,11 @@ def test_mapper_killed_mid_replay_continues_from_its_save(tiny_world, tmp_path):
         saved = _saved_states(save_dir)  # the last save before the kill
         registered = {i for i, s in saved.items() if s == 'registered'}
         assert len(registered) >= 3 and all(i.startswith('ground0/') for i in saved)
-        rclpy.spin_once(node, timeout_sec=0.5)
+        # take every message the killed mapper sent before its end (one spin_once takes one
+        # callback: what stayed queued came in after the restart, with the old stamps)
+        drain_end = time.monotonic() + 2.0
+        while time.monotonic() < drain_end:
+            rclpy.spin_once(node, timeout_sec=0.1)
         for v in got.values():
             v.clear()
 
