@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_data
-from cvdsfm_ros.core.crossview.ground import pitch_down_of, view_pitch_rad
+from cvdsfm_ros.core.crossview.ground import view_pitch_rad
 
 
 def test_view_pitch_takes_the_measured_tilt_then_the_map_then_the_mount():
@@ -24,12 +24,14 @@ def test_view_pitch_takes_the_measured_tilt_then_the_map_then_the_mount():
     assert view_pitch_rad() is None
 
 
-def test_pitch_down_of_a_camera_looking_down():
-    """Check: a camera 30 deg below the horizon, and one looking straight down."""
+def test_map_pose_pitch_of_a_camera_looking_down():
+    """Check: the pitch taken from a map pose, 30 deg below the horizon and straight down."""
+    from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
     from cvdsfm_ros.core.synth.cameras import look_rotation
-    assert pitch_down_of(look_rotation(0.7, math.radians(-30.0))) == pytest.approx(
+    assert tilt_of_rotation(look_rotation(0.7, math.radians(-30.0)))[0] == pytest.approx(
         math.radians(30.0))
-    assert pitch_down_of(look_rotation(0.0, math.radians(-90.0))) == pytest.approx(math.pi / 2)
+    assert tilt_of_rotation(look_rotation(0.0, math.radians(-90.0)))[0] == pytest.approx(
+        math.pi / 2)
 
 
 class _Recorder:
@@ -76,7 +78,9 @@ def test_pipeline_gives_the_ground_estimator_tilt_and_height():
     assert got['pitch_rad'] == pytest.approx(math.radians(5.0)) and not got['pitch_measured']
     assert got['altitude_m'] == pytest.approx(pipe.mapper.cfg.ground_camera_height_m)
     # once the vehicle has a pose in the map, its pitch stands in for the mount's
-    pipe._vehicle_stamp['old'] = ('ground0', 1)
+    from cvdsfm_ros.core.mapping import ImageObservation
+    pipe.mapper.add_image(ImageObservation('old', 'ground0', 'ground', 1, None, 64, 48,
+                                           np.zeros((0, 2))))
     pose = np.eye(4)
     pose[:3, :3] = look_rotation(0.2, math.radians(-8.0))
     pipe.mapper.step = lambda: StepResult(changed={'old': PoseResult(pose, None, 'x', 0)})

@@ -190,7 +190,8 @@ def _load_synthetic(root: Path) -> Dataset:
 
 def _set_mount_pitch(frames: List[Frame], vehicles: Any, path: Path) -> None:
     """Give each frame its vehicle's nominal camera pitch from world.json's mounts."""
-    from cvdsfm_ros.core.frames import mount_pitch_down_deg
+    from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
+    from cvdsfm_ros.core.frames import mount_transform
     if not isinstance(vehicles, dict):
         return
     pitch: Dict[str, float] = {}
@@ -205,7 +206,8 @@ def _set_mount_pitch(frames: List[Frame], vehicles: Any, path: Path) -> None:
         except (TypeError, ValueError) as e:
             raise DatasetError(f'{path}: vehicles.{name}.camera_mount_rpy_deg must be three '
                                f'finite angles ({e})') from None
-        pitch[name] = mount_pitch_down_deg(vals)
+        R_level_cam = mount_transform((0.0, 0.0, 0.0), np.radians(vals))[:3, :3]  # noqa: N806
+        pitch[name] = math.degrees(tilt_of_rotation(R_level_cam)[0])
     for f in frames:
         f.mount_pitch_down_deg = pitch.get(f.vehicle)
 

@@ -46,12 +46,6 @@ def mount_transform(xyz_m: Sequence[float], rpy_rad: Sequence[float]) -> np.ndar
     return T
 
 
-def mount_pitch_down_deg(rpy_deg: Sequence[float]) -> float:
-    """Return the optical axis' pitch below the horizon (deg) of a mount on a level body."""
-    z = mount_transform((0.0, 0.0, 0.0), np.radians(np.asarray(rpy_deg, float)))[:3, 2]
-    return float(np.degrees(np.arcsin(np.clip(-z[2], -1.0, 1.0))))
-
-
 def body_pose(T_map_optical: np.ndarray, cov6: Optional[np.ndarray],  # noqa: N803
               T_base_optical: np.ndarray) -> Tuple[np.ndarray, Optional[np.ndarray]]:  # noqa: N803
     """Return ``(T_map_base, cov6_base)`` from the camera's pose and its mount.

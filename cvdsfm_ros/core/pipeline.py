@@ -205,7 +205,6 @@ class LocalizationPipeline:
         # per image: seconds from the start of its processing to its first pose
         self.latency_s: Dict[Any, float] = {}
         self._arrived_s: Dict[Any, float] = {}
-        self._vehicle_stamp: Dict[Any, tuple] = {}  # image id -> (vehicle, stamp)
         self._map_pitch: Dict[str, tuple] = {}  # vehicle -> (stamp, pitch) of its newest pose
         self.last_frontend: Optional[tuple] = None  # (features, estimate) of the last image
 
@@ -258,7 +257,6 @@ class LocalizationPipeline:
         from cvdsfm_ros.core.mapping import ImageObservation
         t0 = time.perf_counter()
         self._arrived_s.setdefault(item.image_id, t0)
-        self._vehicle_stamp[item.image_id] = (item.vehicle, int(item.stamp_ns))
         K = item.intrinsics.K if item.intrinsics is not None else None  # noqa: N806
         fi = self.front.image(item.image_id, item.vehicle, item.kind, item.image, K, None,
                               item.heading_rad, self._attitude(item), features)
@@ -309,13 +307,15 @@ class LocalizationPipeline:
         return result
 
     def _step(self) -> Any:
-        from cvdsfm_ros.core.crossview.ground import pitch_down_of
+        from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
         result = self.mapper.step()
         now = time.perf_counter()
         for image_id, pose in result.changed.items():
-            vehicle, stamp_ns = self._vehicle_stamp.get(image_id, (None, 0))
-            if vehicle is not None and stamp_ns >= self._map_pitch.get(vehicle, (-1, None))[0]:
-                self._map_pitch[vehicle] = (stamp_ns, pitch_down_of(pose.T_map_cam[:3, :3]))
+            img = self.mapper.images.get(image_id)
+            if img is not None and img.obs.stamp_ns >= self._map_pitch.get(
+                    img.obs.vehicle, (-1, None))[0]:
+                self._map_pitch[img.obs.vehicle] = (img.obs.stamp_ns,
+                                                    tilt_of_rotation(pose.T_map_cam[:3, :3])[0])
             if image_id not in self.latency_s and image_id in self._arrived_s:
                 self.latency_s[image_id] = now - self._arrived_s[image_id]
         return result

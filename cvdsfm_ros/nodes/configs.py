@@ -94,9 +94,9 @@ class VehiclesConfig:
         """Return the camera's pitch below the horizon on a level body, None without mounts."""
         if not self.camera_mount_rpy_deg:
             return None
-        from cvdsfm_ros.core.frames import mount_pitch_down_deg
-        i = self.names.index(vehicle)
-        return mount_pitch_down_deg(self.camera_mount_rpy_deg[3 * i:3 * i + 3] or (0.0, 0.0, 0.0))
+        import math
+        from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
+        return math.degrees(tilt_of_rotation(self.mount(vehicle)[:3, :3])[0])
 
     def mount(self, vehicle: str) -> Any:
         """Return ``T_base_optical`` (4x4) of a vehicle's camera."""

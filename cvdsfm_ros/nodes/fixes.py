@@ -239,7 +239,7 @@ class MapPoseBuffer:
 
     def add(self, vehicle: str, msg: Any) -> None:
         """Store a camera pose in the map frame (CameraPose or PoseWithCovarianceStamped)."""
-        from cvdsfm_ros.core.crossview.ground import pitch_down_of
+        from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
         from cvdsfm_ros.core.rotations import matrix_from_quat
         from cvdsfm_ros.core.types import yaw_of_rotation
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
@@ -256,7 +256,7 @@ class MapPoseBuffer:
                        float(np.sqrt(var_h)) if var_h > 0 else float('inf'),
                        yaw_of_rotation(R),
                        float(np.sqrt(var_yaw)) if var_yaw > 0 else float('inf'),
-                       pitch_down_of(R))
+                       tilt_of_rotation(R)[0])
         with self.lock:
             old = self.poses.get(vehicle)
             if old is None or pose.stamp_ns >= old.stamp_ns:

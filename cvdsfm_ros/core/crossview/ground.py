@@ -31,11 +31,6 @@ _EPS = 1e-6
 _MIN_STD = 0.5
 
 
-def pitch_down_of(R_map_cam: np.ndarray) -> float:  # noqa: N803
-    """Return the optical axis' angle below the horizon (rad) of a camera-to-map rotation."""
-    return float(np.arcsin(np.clip(-float(np.asarray(R_map_cam)[2, 2]), -1.0, 1.0)))
-
-
 def view_pitch_rad(measured_elevation_deg: Optional[float] = None,
                    map_pitch_down_rad: Optional[float] = None,
                    nominal_pitch_down_deg: Optional[float] = None) -> Optional[float]:
