@@ -159,7 +159,7 @@ def test_map_pose_buffer_grows_uncertainty_with_age():
 @pytest.mark.ros
 @pytest.mark.slow
 def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
-    """No fix: a ground image gets no estimate; with the vehicle's map pose it is searched.
+    """No fix and no whole-raster search: a ground image gets no estimate; with the map pose, one.
 
     A drone image without a fix is located from the drone's (noisy) map pose to within metres.
     """
@@ -183,6 +183,7 @@ def test_cross_view_prior_falls_back_to_the_map_pose(tiny_world):
                       '-p', f'datum.alt_m:={d.get("alt_m", 0.0)}',
                       '-p', f'vehicles.names:=[{ground.vehicle},{drone.vehicle}]',
                       '-p', 'vehicles.kinds:=[ground,aerial]', '-p', 'fix_wait_s:=0.0',
+                      '-p', 'ground_search_without_position:=false',
                       '-p', 'map_pose_speed_mps:=0.0') as log:
         node = rclpy.create_node('cross_view_prior_test')
         got = []

@@ -132,3 +132,40 @@ def test_an_unmeasured_pitch_makes_only_the_shorter_view():
     assert est.ranges_m(False) == (12.0,)
     off = GroundBevEstimator(GroundConfig(bev_range_m=20.0, bev_short_range_m=0.0))
     assert off.ranges_m(False) == (20.0,)
+
+
+def test_dev_set_ground_views_without_gps_are_searched_over_the_raster():
+    """Check: without GPS a ground view is searched over the whole orthophoto, every yaw.
+
+    Measured with this version on all 25: 9 answer, 0.2-2.3 m from the truth; on the first six
+    (this test) ground_001 and ground_004, the others "not distinct". Before, no ground view
+    without GPS got an estimate. ``ground_search_without_position`` False keeps the old
+    "no estimate".
+    """
+    import cv2
+
+    from cvdsfm_ros.core.dataset_io import load_dataset
+    from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
+
+    ds = load_dataset(shared_data('brighton_multialt_dev'), gps=None)
+    pipe = LocalizationPipeline(ds.frame, str(ds.ortho_path),
+                                PipelineConfig(features='sift+nn', use_gps=False))
+    off = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(
+        features='sift+nn', use_gps=False, ground_search_without_position=False))
+    answered = []
+    for f in [f for f in ds.frames if f.kind == 'ground'][:6]:
+        img = cv2.imread(str(ds.image_path(f)))[..., ::-1].copy()
+        item = ImageInput(image_id=f.name, vehicle=f.vehicle, kind=f.kind, stamp_ns=f.stamp_ns,
+                          image=img, intrinsics=f.intrinsics, heading_rad=f.heading_rad,
+                          pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
+                          camera_height_m=f.camera_height_m)
+        est = pipe.cross_view(item)
+        if est.valid:
+            d = np.array([est.x_m, est.y_m]) - f.gt_enu_m[:2]
+            m2 = float(d @ np.linalg.solve(est.covariance[:2, :2], d))
+            answered.append((f.name, float(np.hypot(*d)), m2))
+        if f.name == 'ground_001.jpg':  # one the search answers for
+            refused = off.cross_view(item)
+            assert not refused.valid and 'coarse position' in refused.reason
+    assert len(answered) >= 2, answered
+    assert all(e < 3.0 and m2 < 11.8 for _, e, m2 in answered), answered  # 3 sigma in 2-D

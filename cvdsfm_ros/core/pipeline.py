@@ -40,8 +40,11 @@ class PipelineConfig:
     tile_gps_sigmas: float = field(default=4.0, metadata={
         'help': 'crop half-size = this many GPS sigmas + the minimum', 'min': 0.0, 'max': 50.0})
     whole_tile_half_size_m: float = field(default=150.0, metadata={
-        'help': 'half-size of the search crop when no coarse position is known',
-        'min': 10.0, 'max': 10000.0})
+        'help': 'largest half-size of the search crop when no coarse position is known (a '
+                'smaller raster is searched whole)', 'min': 10.0, 'max': 10000.0})
+    ground_search_without_position: bool = field(default=True, metadata={
+        'help': 'search a ground image without GPS over that crop (seconds per image; False: '
+                'no estimate)'})
     dem_path: str = field(default='', metadata={
         'help': 'optional DEM/DSM GeoTIFF of terrain heights (metres, ellipsoidal)'})
     dem_sigma_m: float = field(default=0.5, metadata={
@@ -73,13 +76,15 @@ def crop_request(centre_xy: Optional[np.ndarray], sigma_m: Optional[float], m_pe
                  cfg: PipelineConfig, bounds_enu_m: Optional[tuple] = None) -> tuple:
     """Return the (centre, size in px) of the satellite crop to search.
 
-    Around the coarse position with a margin growing with its uncertainty, or the raster's
-    centre (the whole tile) without one.
+    Around the coarse position with a margin growing with its uncertainty, or without one the
+    raster's centre and the whole raster (at most ``whole_tile_half_size_m`` each way).
     """
     if centre_xy is None:
         b = bounds_enu_m or (0.0, 0.0, 0.0, 0.0)
         centre = ((b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0)
         half = cfg.whole_tile_half_size_m
+        if bounds_enu_m is not None:
+            half = min(half, max(b[2] - b[0], b[3] - b[1]) / 2.0 + m_per_px)
     else:
         centre = (float(centre_xy[0]), float(centre_xy[1]))
         half = cfg.tile_half_size_min_m + cfg.tile_gps_sigmas * float(sigma_m or 0.0)
@@ -100,17 +105,19 @@ def estimate_prior(estimator: Any, get_tile: Any, image: np.ndarray,
                    heading_sigma_rad: Optional[float] = None,
                    altitude_m: Optional[float] = None,
                    pitch_rad: Optional[float] = None,
-                   min_tile_valid_fraction: float = 0.02, pitch_measured: bool = False) -> Any:
+                   min_tile_valid_fraction: float = 0.02, pitch_measured: bool = False,
+                   ground_search_without_position: bool = True) -> Any:
     """Run a cross-view estimator on one image; ``get_tile(centre_xy, sigma)`` cuts the crop.
 
     A crop wholly off the raster (:class:`~cvdsfm_ros.core.tiles.OffRasterError`) or with less
     than ``min_tile_valid_fraction`` of raster data in it gives "no estimate: off the raster".
 
-    A ground view carries too little of the scene for a search over a whole raster, so a
-    ground image without a coarse position gets no estimate rather than a slow, unreliable one.
+    A ground image without a coarse position is searched over the whole crop, every yaw (as
+    the paper does; seconds per image), unless ``ground_search_without_position`` is False:
+    then it gets no estimate.
     """
     from cvdsfm_ros.core.crossview import DEFAULT_FOR_KIND, CrossViewEstimate
-    if kind == 'ground' and gps_xy_m is None:
+    if kind == 'ground' and gps_xy_m is None and not ground_search_without_position:
         return CrossViewEstimate.invalid('ground image without a coarse position (GPS)',
                                          'ground_bev_correlation')
     from cvdsfm_ros.core.tiles import OFF_RASTER, OffRasterError
@@ -227,7 +234,8 @@ class LocalizationPipeline:
             item.intrinsics, item.kind,
             np.asarray(item.gps_enu_m[:2], float) if use else None,
             item.gps_sigma_m if use else None, item.heading_rad, item.heading_sigma_rad,
-            height, pitch, pitch_measured=item.pitch_deg is not None)
+            height, pitch, pitch_measured=item.pitch_deg is not None,
+            ground_search_without_position=self.cfg.ground_search_without_position)
 
     def _camera_height(self, item: ImageInput) -> float:
         """Return a ground camera's height above the ground: given, else the configured one."""

@@ -134,6 +134,9 @@ class CrossViewNodeConfig:
     prior_topic: str = _f('cross_view/prior', 'output CrossViewPrior topic')
     search_radius_m: float = _f(150.0, 'crop half-size searched when an image has no GPS',
                                 min=5.0, max=5000.0)
+    ground_search_without_position: bool = _f(True, 'search a ground image with neither fix '
+                                              'nor recent map pose over that crop, every yaw '
+                                              '(seconds per image; false: no estimate)')
     tile_half_size_min_m: float = _f(40.0, 'smallest crop half-size around the GPS position',
                                      min=5.0, max=5000.0)
     tile_gps_sigmas: float = _f(4.0, 'crop half-size grows by this many GPS sigmas',

@@ -89,6 +89,7 @@ class GroundConfig:
     min_valid_fraction: float = _f(0.05, 'BEV share with satellite data needed', 0.0, 1.0)
     sigma_floor_xy_m: float = _f(0.5, 'added standard deviation of x and y', 0.0, 100.0)
     sigma_floor_yaw_rad: float = _f(0.02, 'added standard deviation of yaw', 0.0, 3.2)
+    threads: int = _f(2, 'threads scoring the yaw hypotheses', 1, 64)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Optional, Tuple
 
 import cv2
@@ -188,9 +189,12 @@ class GroundBevEstimator:
         tile_gray = cv2.cvtColor(tile.image, cv2.COLOR_RGB2GRAY)
         # Translation window in tile pixels.
         half = int(math.ceil(range_m / s))
-        if gps_xy_m is None:
-            center = np.array([(tile.size_px[0] - 1) / 2.0, (tile.size_px[1] - 1) / 2.0])
-            rad = max(tile.size_px) // 2
+        if gps_xy_m is None:  # the whole tile: the box around its raster data
+            rows, cols = np.nonzero(tile.mask)
+            if not len(rows):
+                return CrossViewEstimate.invalid('satellite tile has no data', NAME)
+            center = np.array([(cols.min() + cols.max()) / 2.0, (rows.min() + rows.max()) / 2.0])
+            rad = int(math.ceil(max(cols.max() - cols.min(), rows.max() - rows.min()) / 2.0))
         else:
             center = tile.enu_to_px(np.asarray(gps_xy_m, float)[:2])
             sg = float(gps_sigma_m or cfg.default_gps_sigma_m)
@@ -213,16 +217,20 @@ class GroundBevEstimator:
         for f in sat_feats:
             f[fill] = float(f[~fill].mean()) if (~fill).any() else 0.0
         yaws = self._yaw_hypotheses(heading_rad, heading_sigma_rad)
-        scores = []
-        for yaw in yaws:
-            bev, ok = render_bev(gray, intr, yaw, cam_h, pitch, s, range_m,
-                                 cfg.bev_near_m)
+
+        def score(yaw: float) -> Optional[np.ndarray]:
+            bev, ok = render_bev(gray, intr, yaw, cam_h, pitch, s, range_m, cfg.bev_near_m)
             feats, m = _features(bev, ok, cfg.blur_px)
             if m.sum() < 50:
-                return CrossViewEstimate.invalid('bird\'s-eye view is empty (camera height / '
-                                                 'pitch / intrinsics?)', NAME)
-            sc = np.mean([masked_ncc(sf, tf, m) for sf, tf in zip(sat_feats, feats)], axis=0)
-            scores.append(sc)
+                return None
+            return np.mean([masked_ncc(sf, tf, m) for sf, tf in zip(sat_feats, feats)], axis=0)
+
+        # OpenCV releases the GIL: the yaw hypotheses are scored on parallel threads.
+        with ThreadPoolExecutor(max(1, min(cfg.threads, len(yaws)))) as pool:
+            scores = list(pool.map(score, yaws))
+        if any(sc is None for sc in scores):
+            return CrossViewEstimate.invalid('bird\'s-eye view is empty (camera height / '
+                                             'pitch / intrinsics?)', NAME)
         vol = np.stack(scores)  # (yaw, dy, dx)
         est = self._summarize(vol, yaws, region.shape, (r0, c0), half, tile)
         est.extras['bev_range_m'] = float(range_m)
@@ -249,7 +257,7 @@ class GroundBevEstimator:
         yi, dy, dx = np.unravel_index(k, vol.shape)
         best = float(vol[yi, dy, dx])
         # Camera pixel in the tile for every offset: origin + offset + half.
-        yy, xx = np.meshgrid(np.arange(vol.shape[1]), np.arange(vol.shape[2]), indexing='ij')
+        yy, xx = np.ogrid[:vol.shape[1], :vol.shape[2]]
         dist_m = np.hypot(yy - dy, xx - dx) * s
         dyaw = np.abs(np.angle(np.exp(1j * (yaws - yaws[yi]))))
         far = (dist_m[None] > cfg.exclusion_radius_m) | (
@@ -266,17 +274,25 @@ class GroundBevEstimator:
                                              extras=extras)
         w = np.exp((vol - best) / cfg.temperature)
         w /= w.sum()
-        u = origin[1] + xx + half
-        v = origin[0] + yy + half
-        xy = tile.px_to_enu(np.stack([u, v], -1))
-        px, py = xy[..., 0][None], xy[..., 1][None]
-        rel_yaw = np.angle(np.exp(1j * (yaws - yaws[yi])))[:, None, None]
+        # East of every column and north of every row of the camera pixel in the tile
+        # (origin + offset + half); the moments are sums over the yaw, row and column axes.
+        cols = origin[1] + np.arange(vol.shape[2]) + half
+        rows = origin[0] + np.arange(vol.shape[1]) + half
+        east = tile.px_to_enu(np.stack([cols, np.zeros_like(cols)], -1))[:, 0]
+        north = tile.px_to_enu(np.stack([np.zeros_like(rows), rows], -1))[:, 1]
         # Report the peak (MAP); the covariance is the softmax's second moment about it, so
         # it also covers the distance between the peak and the distribution's mean.
-        peak_xy = xy[dy, dx]
-        mx, my, myaw = float(peak_xy[0]), float(peak_xy[1]), 0.0
-        d = [px - mx, py - my, rel_yaw]
-        cov = np.array([[float((w * a * b).sum()) for b in d] for a in d])
+        mx, my, myaw = float(east[dx]), float(north[dy]), 0.0
+        de, dn = east - mx, north - my
+        rel_yaw = np.angle(np.exp(1j * (yaws - yaws[yi])))
+        w_rc = w.sum(0)
+        c_ee = float(w_rc.sum(0) @ (de * de))
+        c_nn = float(w_rc.sum(1) @ (dn * dn))
+        c_en = float(dn @ w_rc @ de)
+        c_ey = float(rel_yaw @ (w.sum(1) @ de))
+        c_ny = float(rel_yaw @ (w.sum(2) @ dn))
+        c_yy = float(w.sum((1, 2)) @ (rel_yaw * rel_yaw))
+        cov = np.array([[c_ee, c_en, c_ey], [c_en, c_nn, c_ny], [c_ey, c_ny, c_yy]])
         step = math.radians(cfg.yaw_step_deg)
         cov += np.diag([s * s / 12 + cfg.sigma_floor_xy_m ** 2] * 2
                        + [step * step / 12 + cfg.sigma_floor_yaw_rad ** 2])
