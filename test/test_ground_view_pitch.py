@@ -169,3 +169,40 @@ def test_dev_set_ground_views_without_gps_are_searched_over_the_raster():
             assert not refused.valid and 'coarse position' in refused.reason
     assert len(answered) >= 2, answered
     assert all(e < 3.0 and m2 < 11.8 for _, e, m2 in answered), answered  # 3 sigma in 2-D
+
+
+def test_dev_set_drone_estimates_agree_with_the_measured_tilt():
+    """Check: the low drones' cross-view estimates (GPS truth + 3 m) stay within 3 sigma.
+
+    The gimbal's tilt is the first rectification tried and a homography whose camera tilt is
+    more than ``max_tilt_error_deg`` from it is refused. Before, low_drone_012 got a 13-inlier
+    homography with no camera pose in it, 7.9 m off with a 0.51 m sigma, and low_drone_006 one
+    tilted 13 deg from its gimbal, 4.9 m off; measured with this version: 16 of 20 answer, all
+    within 2.2 m.
+    """
+    import cv2
+
+    from cvdsfm_ros.core.dataset_io import load_dataset
+    from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
+
+    ds = load_dataset(shared_data('brighton_multialt_dev'), gps='gt', gps_noise_m=3.0, seed=0)
+    pipe = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(features='sift+nn'))
+    got = {}
+    for f in ds.frames:
+        if not f.name.startswith('low_drone'):
+            continue
+        img = cv2.imread(str(ds.image_path(f)))[..., ::-1].copy()
+        est = pipe.cross_view(ImageInput(
+            image_id=f.name, vehicle=f.vehicle, kind=f.kind, stamp_ns=f.stamp_ns, image=img,
+            intrinsics=f.intrinsics, gps_enu_m=f.gps_enu_m, gps_sigma_m=3.0,
+            heading_rad=f.heading_rad, altitude_agl_m=f.altitude_agl_m, pitch_deg=f.pitch_deg,
+            roll_deg=f.roll_deg))
+        if est.valid:
+            d = np.array([est.x_m, est.y_m]) - f.gt_enu_m[:2]
+            got[f.name] = (float(np.hypot(*d)),
+                           float(d @ np.linalg.solve(est.covariance[:2, :2], d)))
+        else:
+            got[f.name] = est.reason
+    valid = {k: v for k, v in got.items() if isinstance(v, tuple)}
+    assert len(valid) >= 14, got
+    assert all(m2 < 11.8 and e < 3.0 for e, m2 in valid.values()), got  # 3 sigma in 2-D

@@ -272,7 +272,10 @@ class AerialHomographyEstimator:
                  pitch_measured: bool = True) -> CrossViewEstimate:
         """Register a drone image against the tile; see :class:`CrossViewEstimate`.
 
-        ``pitch_rad`` and ``pitch_measured`` are not used: the tilt comes from the homography.
+        A measured pitch (``pitch_rad`` below the horizon with ``pitch_measured``: gimbal,
+        IMU) is the first rectification tilt tried, and a homography whose camera tilt is more
+        than ``max_tilt_error_deg`` from it is refused; otherwise the tilt comes from the
+        homography alone.
         """
         cfg = self.config
         name = f'{NAME}/{self.backend}'
@@ -300,8 +303,14 @@ class AerialHomographyEstimator:
             n = cfg.rotations_without_heading
             psis = [math.pi / 2 + 2 * math.pi * i / n for i in range(n)]
         ctx = (image, intr, alt, s_match, ms, k, tile_img, tile_mask, s_up)
+        tilt_meas = None
+        tilts = list(cfg.tilt_hypotheses_deg)
+        if pitch_measured and pitch_rad is not None and math.isfinite(pitch_rad):
+            tilt_meas = float(np.clip(90.0 - math.degrees(pitch_rad), 0.0, 80.0))
+            tilts = [tilt_meas] + [t for t in tilts if abs(t - tilt_meas)
+                                   > cfg.refine_min_tilt_change_deg]
         best = None
-        for psi, tilt in [(p, t) for t in cfg.tilt_hypotheses_deg for p in psis]:
+        for psi, tilt in [(p, t) for t in tilts for p in psis]:
             cand = self._try(ctx, psi, tilt)
             if cand is not None and (best is None or cand[0] > best[0]):
                 best = cand
@@ -337,7 +346,7 @@ class AerialHomographyEstimator:
         if h_ref is not None:
             h_tot = h_ref
         return self._pose(h_tot, src, dst, intr, tile, gsd, n_in, ratio, name, extras,
-                          gps_xy_m, gps_sigma_m)
+                          gps_xy_m, gps_sigma_m, tilt_meas)
 
     def _matching_tile(self, tile: Tile, ms: float):
         """Tile upsampled by ``ms`` and its eroded mask, cached for the last tile."""
@@ -381,7 +390,7 @@ class AerialHomographyEstimator:
         return (int(inl.sum()), len(pa), src, dst, s_up @ hm @ a3, det, tilt)
 
     def _pose(self, h, src, dst, intr, tile, gsd, n_in, ratio, name, extras, gps_xy_m,
-              gps_sigma_m) -> CrossViewEstimate:
+              gps_sigma_m, tilt_meas: Optional[float] = None) -> CrossViewEstimate:
         cfg = self.config
         cx, cy = intr.cx_px, intr.cy_px
         extras['H_image_to_tile'] = h.tolist()
@@ -396,6 +405,12 @@ class AerialHomographyEstimator:
         out_fn = nadir
         pose, tilt = pose_from_homography(h, intr.K, tile, cfg.up_yaw_below_tilt_deg)
         extras['tilt_deg'] = tilt
+        if tilt_meas is not None and cfg.max_tilt_error_deg > 0 and (
+                pose is None or abs(tilt - tilt_meas) > cfg.max_tilt_error_deg):
+            shown = 'no camera pose' if pose is None else f'camera tilt {tilt:.1f} deg'
+            return CrossViewEstimate.invalid(
+                f'homography gives {shown}, the measured tilt is {tilt_meas:.1f} deg', name,
+                n_in, extras)
         if pose is not None and tilt > cfg.oblique_threshold_deg:
             x, y, yaw = pose
             out_fn = planar

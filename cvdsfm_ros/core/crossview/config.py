@@ -37,6 +37,8 @@ class AerialConfig:
     tilt_hypotheses_deg: Tuple[float, ...] = _f(
         (0.0, 45.0), 'camera tilts from nadir tried for the ortho rectification', 0.0, 80.0)
     enough_inliers: int = _f(50, 'stop trying hypotheses at this many inliers', 4, 100000)
+    max_tilt_error_deg: float = _f(10.0, 'refuse a homography whose camera tilt is further '
+                                   'from a measured one (gimbal, IMU); 0: off', 0.0, 90.0)
     refine_min_tilt_change_deg: float = _f(3.0, 're-rectify when the tilt found differs more',
                                            0.0, 90.0)
     up_yaw_below_tilt_deg: float = _f(20.0, 'below this tilt yaw is the image up direction',
