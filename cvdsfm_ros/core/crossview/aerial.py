@@ -307,8 +307,10 @@ class AerialHomographyEstimator:
         tilts = list(cfg.tilt_hypotheses_deg)
         if pitch_measured and pitch_rad is not None and math.isfinite(pitch_rad):
             tilt_meas = float(np.clip(90.0 - math.degrees(pitch_rad), 0.0, 80.0))
-            tilts = [tilt_meas] + [t for t in tilts if abs(t - tilt_meas)
-                                   > cfg.refine_min_tilt_change_deg]
+            # first the configured tilt that is as good as the measured one, else the measured
+            near = [t for t in tilts if abs(t - tilt_meas) <= cfg.refine_min_tilt_change_deg]
+            first = near[0] if near else tilt_meas
+            tilts = [first] + [t for t in tilts if t != first]
         best = None
         for psi, tilt in [(p, t) for t in tilts for p in psis]:
             cand = self._try(ctx, psi, tilt)
