@@ -198,6 +198,50 @@ def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
 
 
 @pytest.mark.ros
+def test_mapper_places_from_gps_at_once_after_no_estimate(ros_context):
+    """A "no estimate" answer of cross_view_prior ends the wait for a prior, in either order.
+
+    Before, the mapper dropped invalid CrossViewPriors and waited prior_wait_s (3 s) from the
+    features for a prior that would not come: on the tiny world every drone image without a
+    cross-view estimate got its first pose 3.2 s after its arrival.
+    """
+    import time
+
+    from cvdsfm_ros.msg import CrossViewPrior
+    from cvdsfm_ros.nodes.mapper import MapperNode
+    node = MapperNode()
+    node.cfg = dataclasses.replace(node.cfg, prior_wait_s=600.0)
+    try:
+        for order, sec in (('features first', 0), ('no estimate first', 1)):
+            msg = _features_at_datum_time(node)
+            msg.header.stamp.sec += sec
+            msg.image_id = f'{msg.vehicle}/{order}'
+            node.fixes.add(msg.vehicle, _fix_at_datum(node, msg.header.stamp))
+            refusal = CrossViewPrior(image_id=msg.image_id, vehicle=msg.vehicle, valid=False,
+                                     reason='correlation peak not distinct')
+            refusal.header.stamp = msg.header.stamp
+            first, then = ((node._on_features, msg), (node._on_prior, refusal))
+            if sec:
+                first, then = then, first
+            first[0](first[1])
+            then[0](then[1])
+            deadline = time.monotonic() + 20.0
+            img = None
+            while time.monotonic() < deadline:  # no one ends the 600 s wait but the refusal
+                with node.lock:
+                    img = node.mapper.images.get(msg.image_id)
+                    if img is not None and img.prior is not None:
+                        break
+                time.sleep(0.05)
+            assert img is not None and img.prior is not None, order
+            assert img.prior.from_gps and abs(img.prior.x_m) < 1.0, order
+        assert not node.no_estimate
+    finally:
+        node.close()
+        node.destroy_node()
+
+
+@pytest.mark.ros
 def test_mapper_takes_the_fix_a_front_end_sent_with_the_features(ros_context):
     """No fix on the sensor topic (another host, a link outage): the one in the message places it.
 

@@ -264,7 +264,8 @@ class MapperNodeConfig:
                                  'second after CameraPose has a subscriber, or after this wait',
                                  min=0.0, max=600.0)
     use_gps: bool = _f(True, 'use NavSatFix as a weak prior where no cross-view prior arrives')
-    prior_wait_s: float = _f(3.0, 'how long to wait for a cross-view prior before using GPS',
+    prior_wait_s: float = _f(3.0, 'how long to wait for a cross-view prior before using GPS '
+                             '(not once cross_view_prior has answered "no estimate")',
                              min=0.0, max=600.0)
     fix_max_age_s: float = _f(0.6, 'a fix this close in time to an image is its GPS',
                               min=0.0, max=60.0)

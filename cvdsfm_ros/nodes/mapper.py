@@ -39,6 +39,7 @@ from cvdsfm_ros.nodes.pose_msgs import (camera_fix, matrix_to_pose, points_to_cl
 # After loading a map: how long after the first CameraPose subscriber matched the loaded poses
 # go out, so that the subscribers starting with it match too (within republish_wait_s).
 REPUBLISH_GRACE_S = 1.0
+_MAX_NO_ESTIMATE = 1000  # "no estimate" answers kept for features still to come
 
 
 class MapperNode(Node):
@@ -129,6 +130,8 @@ class MapperNode(Node):
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
+        # images cross_view_prior said "no estimate" for before their features came
+        self.no_estimate: Dict[str, float] = {}
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info)
         for v in self.vehicles.names:
             if self.cfg.odom_topic:
@@ -245,8 +248,10 @@ class MapperNode(Node):
         if fix is not None:
             self.image_fix[iid] = fix
         if self.cfg.use_gps and iid not in self.have_prior:
-            # the GPS prior is made when the wait is over: the fix may come after the features
-            self.gps_fallback[iid] = (arrived_s + self.cfg.prior_wait_s, None)
+            # the GPS prior is made when the wait is over: the fix may come after the features;
+            # no wait where cross_view_prior has said "no estimate" already
+            wait = 0.0 if self.no_estimate.pop(iid, None) is not None else self.cfg.prior_wait_s
+            self.gps_fallback[iid] = (arrived_s + wait, None)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -279,7 +284,12 @@ class MapperNode(Node):
         self.dirty = True
 
     def _on_prior(self, msg: Any) -> None:
-        if self.mapper is None or not msg.valid:
+        if self.mapper is None:
+            return
+        if not msg.valid:  # "no estimate": the image's GPS fallback need not wait any longer
+            self._take_sensors(msg.vehicle, msg.fix, ())
+            iid = msg.image_id
+            self._post(lambda: self._no_estimate(iid, time.monotonic()))
             return
         from cvdsfm_ros.core.mapping import PriorObservation
         cov = np.asarray(msg.covariance, float).reshape(3, 3)
@@ -296,6 +306,18 @@ class MapperNode(Node):
         if self.cfg.use_gps:
             attach_gps(prior, *self._gps_of(msg.vehicle, stamp_to_ns(msg.header.stamp)))
         self._post(lambda: self._add_prior(prior))
+
+    def _no_estimate(self, iid: str, now: float) -> None:
+        """Make an image's GPS fallback due now: cross_view_prior had no estimate for it."""
+        if iid in self.have_prior:
+            return
+        if iid in self.gps_fallback:
+            deadline, prior = self.gps_fallback[iid]
+            self.gps_fallback[iid] = (min(deadline, now), prior)
+        elif iid not in self.stamps:  # its features are still to come
+            self.no_estimate[iid] = now
+            while len(self.no_estimate) > _MAX_NO_ESTIMATE:  # features that never came
+                del self.no_estimate[next(iter(self.no_estimate))]
 
     def _add_prior(self, prior: Any) -> None:
         self.have_prior.add(prior.image_id)

@@ -271,8 +271,14 @@ class Mapper:
             al.update_alignment(s)
 
     def has_idle_work(self) -> bool:
-        """Whether a step without new input would do something (flush, relinearize)."""
-        return self.state.graph.has_idle_work()
+        """Whether a step without new input would do something.
+
+        Flush or relinearize the map, or place an image that waits with a prior (it is placed
+        from its priors alone once it has waited ``prior_only_after_steps`` steps).
+        """
+        s = self.state
+        return s.graph.has_idle_work() or any(
+            img.state == WAITING and img.prior is not None for img in s.by_idx)
 
     # ------------------------------------------------------------------ outputs
     def _pose_of(self, img: ImageRecord, with_cov: bool) -> Optional[PoseResult]:
