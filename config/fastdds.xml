@@ -3,7 +3,10 @@
   Fast DDS profile of cvdsfm_ros for large images on one host.
   - shared memory with 64 MiB segments carries multi-megabyte images without fragmentation;
   - UDPv4 only on the loopback interface, so no traffic leaves the machine;
-  - a 0.5 s lease announcement makes late-joining subscribers discover publishers quickly.
+  - a 0.5 s lease announcement makes late-joining subscribers discover publishers quickly;
+  - reliable writers send a heartbeat every 0.1 s (the default is 3 s): a sample a reader has
+    missed, as happens while a new connection comes up, is repaired within 0.1 s instead of
+    holding every later sample on that topic for up to 3 s.
   `cvdsfm launch` and the tests set FASTRTPS_DEFAULT_PROFILES_FILE to this file unless the user
   has set it already.
 -->
@@ -45,5 +48,14 @@
         </builtin>
       </rtps>
     </participant>
+
+    <data_writer profile_name="cvdsfm_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>100000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>

@@ -21,14 +21,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import TYPE_CHECKING, Optional, Tuple
 
 import cv2
 import numpy as np
 
-from cvdsfm_ros.core.features.registry import Pipeline
 from cvdsfm_ros.core.features.types import Features
 from cvdsfm_ros.core.frames import R_LINK_OPTICAL, rpy_matrix, rpy_of_matrix
+
+if TYPE_CHECKING:  # the registry imports torch: not for the nodes that only need the geometry
+    from cvdsfm_ros.core.features.registry import Pipeline
 
 
 @dataclass(frozen=True)

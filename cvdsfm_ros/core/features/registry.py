@@ -8,7 +8,6 @@ from typing import Callable, Dict, Optional, Tuple
 
 import cv2
 import numpy as np
-import torch
 
 from cvdsfm_ros.core.features import extractors as E
 from cvdsfm_ros.core.features import matchers as M
@@ -57,6 +56,7 @@ class Pipeline:
         self.preset = preset
         self.config = config
         if config.num_threads > 0:
+            import torch  # here, not at import: the package's light modules need no torch
             torch.set_num_threads(config.num_threads)
             cv2.setNumThreads(config.num_threads)
         ext, mat = PRESETS[preset]
