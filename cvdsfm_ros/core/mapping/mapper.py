@@ -271,14 +271,13 @@ class Mapper:
             al.update_alignment(s)
 
     def has_idle_work(self) -> bool:
-        """Whether a step without new input would do something.
+        """Whether a step without new input would do something (flush, relinearize).
 
-        Flush or relinearize the map, or place an image that waits with a prior (it is placed
-        from its priors alone once it has waited ``prior_only_after_steps`` steps).
+        An image waiting with a prior is not such work: it waits ``prior_only_after_steps``
+        steps of new input (the matches the next images bring), as it would offline, so that it
+        can still start or join the map instead of being placed from its prior at once.
         """
-        s = self.state
-        return s.graph.has_idle_work() or any(
-            img.state == WAITING and img.prior is not None for img in s.by_idx)
+        return self.state.graph.has_idle_work()
 
     # ------------------------------------------------------------------ outputs
     def _pose_of(self, img: ImageRecord, with_cov: bool) -> Optional[PoseResult]:
