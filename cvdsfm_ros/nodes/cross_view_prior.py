@@ -42,9 +42,7 @@ class CrossViewPriorNode(Node):
         self.frame = LocalFrame(Datum(self.datum.lat_deg, self.datum.lon_deg, self.datum.alt_m))
         self.pipeline_cfg = PipelineConfig(tile_half_size_min_m=self.cfg.tile_half_size_min_m,
                                            tile_gps_sigmas=self.cfg.tile_gps_sigmas,
-                                           whole_tile_half_size_m=self.cfg.search_radius_m,
-                                           ground_search_without_position=(
-                                               self.cfg.ground_search_without_position))
+                                           whole_tile_half_size_m=self.cfg.search_radius_m)
         from cvdsfm_ros.msg import CrossViewPrior
         from cvdsfm_ros.srv import GetTile
         self.prior_pub = self.create_publisher(CrossViewPrior, self.cfg.prior_topic,
@@ -187,7 +185,7 @@ class CrossViewPriorNode(Node):
                              altitude_m=altitude, pitch_rad=pitch,
                              pitch_measured=measured,
                              ground_search_without_position=(
-                                 self.pipeline_cfg.ground_search_without_position))
+                                 self.cfg.ground_search_without_position))
         out = CrossViewPrior()
         out.header.stamp = msg.header.stamp
         out.header.frame_id = self.datum.map_frame
