@@ -364,6 +364,17 @@ def test_nn_matcher_equals_brute_force_mutual_ratio():
     assert np.all((got.scores > 0) & (got.scores <= 1))
 
 
+def test_nn_matcher_rejects_a_descriptor_with_two_equally_near_neighbours():
+    """Two neighbours at the same distance, 0 included, are ambiguous: no match for that row."""
+    da = np.array([[0, 0, 0, 0], [5, 5, 5, 5], [9, 0, 9, 0]], np.float32)
+    db = np.array([[0, 0, 0, 0], [0, 0, 0, 0], [5, 5, 5, 4], [9, 0, 9, 0.5],
+                   [9, 0, 9, -0.5]], np.float32)
+    fa = Features(np.zeros((3, 2), np.float32), np.ones(3, np.float32), da, (8, 8), 'sift+nn')
+    fb = Features(np.zeros((5, 2), np.float32), np.ones(5, np.float32), db, (8, 8), 'sift+nn')
+    got = get_pipeline('sift+nn', FeatureConfig(sift_ratio=0.8), cached=False).match(fa, fb)
+    assert got.indices.tolist() == [[1, 2]]  # row 0: two copies at 0; row 2: two at 0.5
+
+
 def test_ransac_iterations_bounded_by_min_inliers(monkeypatch):
     """The search stops once a model of min_inliers would have been found; same inliers."""
     from cvdsfm_ros.core.features import verify as V

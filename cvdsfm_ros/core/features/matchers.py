@@ -32,7 +32,10 @@ class MutualNNRatioMatcher(Matcher):
         """Return mutual NN matches with ratio < ``sift_ratio``; score = 1 - ratio.
 
         One matrix of squared distances (a GEMM) serves both directions: the two nearest
-        neighbours a -> b by row, the nearest b -> a by column.
+        neighbours a -> b by row (a row minimum, then the minimum with it masked), and the
+        nearest b -> a only in the columns of the matches that pass the ratio test. Reductions
+        along the rows of the C-ordered matrix are several times faster than a partition of it
+        or an argmin down all of its columns.
         """
         if len(a) < 2 or len(b) < 2:
             return empty_matches()
@@ -44,18 +47,23 @@ class MutualNNRatioMatcher(Matcher):
         d2 += np.einsum('ij,ij->i', db, db)[None, :]
         np.maximum(d2, 0.0, out=d2)
         rows = np.arange(len(da))
-        two = np.argpartition(d2, 1, axis=1)[:, :2]
-        dist = d2[rows[:, None], two]
-        order = np.argsort(dist, axis=1, kind='stable')
-        two = np.take_along_axis(two, order, 1)
-        dist = np.sqrt(np.take_along_axis(dist, order, 1))
-        ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-12)
-        mutual = d2.argmin(axis=0)[two[:, 0]] == rows
-        ok = (ratio < self.config.sift_ratio) & mutual
+        best = d2.argmin(axis=1)
+        first = d2[rows, best]
+        d2[rows, best] = np.inf
+        second = d2.min(axis=1)
+        d2[rows, best] = first
+        # two neighbours at the same distance (0 included) are ambiguous: ratio 1, no match
+        ratio = np.sqrt(first) / np.sqrt(np.where(second > 0, second, 1.0))
+        ratio[second <= 0] = 1.0
+        ok = ratio < self.config.sift_ratio
         if not ok.any():
             return empty_matches()
-        return Matches(np.stack([rows[ok], two[ok, 0]], 1).astype(np.int64),
-                       (1.0 - ratio[ok]).astype(np.float32))
+        ia, ib = rows[ok], best[ok]
+        mutual = d2.T[ib].argmin(axis=1) == ia  # each candidate's column, gathered as a row
+        if not mutual.any():
+            return empty_matches()
+        return Matches(np.stack([ia[mutual], ib[mutual]], 1).astype(np.int64),
+                       (1.0 - ratio[ok][mutual]).astype(np.float32))
 
 
 class LightGlueMatcher(Matcher):
