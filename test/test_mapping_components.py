@@ -323,3 +323,47 @@ def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
     feed(Mapper(MapperConfig(global_update_post_updates_max_poses=10)), prob)
     assert {it for n, it in seen if n <= 10} == {1}
     assert {it for n, it in seen if n > 10} == {0}
+
+
+def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
+    """Behind its input, a map past the bound leaves the extra steps to the next idle step."""
+    from cvdsfm_ros.core.mapping import updates
+    from cvdsfm_ros.core.mapping.graph import Graph
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
+    seen, inside, settled = [], [], []
+    graph_flush, global_flush, graph_settle = Graph.flush, updates.flush, Graph.settle
+
+    def graph_spy(self, iterations=0):
+        if inside:
+            seen.append((self.num_isam_poses(), iterations))
+        return graph_flush(self, iterations)
+
+    def global_spy(s):
+        inside.append(1)
+        try:
+            return global_flush(s)
+        finally:
+            inside.pop()
+
+    def settle_spy(self, n):
+        settled.append(self.held)
+        return graph_settle(self, n)
+
+    monkeypatch.setattr(Graph, 'flush', graph_spy)
+    monkeypatch.setattr(updates, 'flush', global_spy)
+    monkeypatch.setattr(Graph, 'settle', settle_spy)
+    m = Mapper(MapperConfig(global_update_post_updates_behind_max_poses=10))
+    m.state.input_waiting = lambda: True
+    feed(m, prob, final_steps=0)
+    assert {it for n, it in seen if n <= 10} == {1}
+    assert {it for n, it in seen if n > 10} == {0}
+    left_out = m.status()['global_updates_behind_input']
+    assert left_out == sum(1 for n, _ in seen if n > 10) > 0
+    m.state.input_waiting = lambda: False
+    settled.clear()
+    m.step()  # idle: the held variables are relinearized
+    assert settled and settled[0] and not m.graph.held
+    offline = Mapper(MapperConfig(global_update_post_updates_behind_max_poses=10))
+    seen.clear()
+    feed(offline, prob)  # nothing ever waits offline: every global update has its extra step
+    assert {it for _, it in seen} == {1} and offline.status()['global_updates_behind_input'] == 0

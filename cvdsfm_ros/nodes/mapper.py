@@ -119,6 +119,8 @@ class MapperNode(Node):
             if self.cfg.load_dir:  # a map that cannot be read stops the node (ConfigError)
                 restored = self._load_map(Mapper)
             self._rotate_save_dir()
+            # behind the input, global updates leave their extra iSAM2 steps to idle time
+            self.mapper.state.input_waiting = self._input_waiting
         self.create_subscription(ImageFeatures, self.cfg.features_topic, self._on_features,
                                  FEATURES_QOS)
         self.create_subscription(ImageMatches, self.cfg.matches_topic, self._on_matches,
@@ -169,6 +171,10 @@ class MapperNode(Node):
         """Queue an input for the step thread and wake it (callbacks never take the lock)."""
         self._inbox.append(apply)
         self._wake.set()
+
+    def _input_waiting(self) -> bool:
+        """Whether inputs came while a step runs (read by the mapper in its step)."""
+        return bool(self._inbox)
 
     def _take_inputs(self) -> None:
         """Apply the queued inputs to the mapper (step thread, under the lock)."""
@@ -624,7 +630,8 @@ class MapperNode(Node):
         st = self._status  # as of the newest step: never waits for one
         values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'localized',
                                          'waiting', 'landmarks', 'pieces', 'global_updates',
-                                         'state', 'gps_fallbacks_waiting')}
+                                         'global_updates_behind_input', 'state',
+                                         'gps_fallbacks_waiting')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
                       inputs_queued=len(self._inbox), nav_late=self.nav_gate.late,
                       nav_covariance_inflated=self.nav_inflated,

@@ -148,6 +148,9 @@ class MapperConfig:
         300, 'those extra calls run while iSAM2 holds up to this many poses; in a larger map '
              'a global update brings a few percent of it, locally refined, and they cost more '
              'than the update itself (idle steps still relinearize everything)', 0)
+    global_update_post_updates_behind_max_poses: int = _f(
+        50, 'the same bound while new input waits for the mapper (a live node behind its '
+            'input): larger maps leave the extra calls to the next idle step', 0)
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')

@@ -15,7 +15,7 @@ import enum
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Dict, Hashable, List, Optional, Tuple
+from typing import Callable, Dict, Hashable, List, Optional, Tuple
 
 import numpy as np
 
@@ -136,6 +136,10 @@ class ImageRecord:
         return ga.pose_key(self.idx)
 
 
+def _never() -> bool:
+    return False
+
+
 class MapState:
     """Everything the components of the mapper read and change."""
 
@@ -174,6 +178,10 @@ class MapState:
         self.prior_only_kept: 'OrderedDict[int, None]' = OrderedDict()
         self.merge_after_flush: List[int] = []  # images registered since the last flush
         self.steps = 0
+        # whether new input waits for the mapper (a live node's queue; offline: never): while
+        # it does, a global update leaves out its extra iSAM2 steps (see updates.flush)
+        self.input_waiting: Callable[[], bool] = _never
+        self.num_post_updates_left_out = 0
         # (reproj_state() when computed, mean reprojection error px)
         self.reproj_cache: Optional[Tuple[tuple, float]] = None
         self._rebuilds_synced = 0

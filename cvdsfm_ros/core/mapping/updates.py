@@ -12,6 +12,16 @@ than half of the global updates' time from 400 images on, and leaving them out t
 the mean position error by 0.01 m at most (0.08-0.10 m either way); in small maps, where one global
 update carries one or two images, they matter (without them the ``small`` world's aerial yaw
 median rose from 1.1 to 5.5 deg).
+
+They are also left out in maps of more than ``global_update_post_updates_behind_max_poses``
+poses while new input waits for the mapper (``MapState.input_waiting``, set by the live mapper
+node; offline nothing ever waits): a live graph that falls behind spends its time on the new
+images, and the next idle step (no input for a while) relinearizes every variable as iSAM2
+would (:meth:`Graph.settle`). In the ``default`` world (first 120 images) the extra steps were
+60% of the global updates' time (one cost 1.2x the update before it, median; 0.4-2.3x): each
+relinearizes thousands of variables (each relinearized pose
+takes in the landmarks it sees), and in a native profile 37% of iSAM2's time was GTSAM's
+``BayesTree::removePath``, whose list of orphaned cliques holds every landmark under the root.
 """
 
 from __future__ import annotations
@@ -36,9 +46,15 @@ def flush(s: MapState) -> bool:
     """
     s.covs.forget_deferred(s.graph)
     post = s.cfg.global_update_post_updates
-    if s.graph.num_isam_poses() > s.cfg.global_update_post_updates_max_poses:
+    n_poses = s.graph.num_isam_poses() if post else 0
+    if n_poses > s.cfg.global_update_post_updates_max_poses:
         post = 0
-    flushed = s.graph.flush(post)
+    behind = bool(post) and n_poses > s.cfg.global_update_post_updates_behind_max_poses and \
+        s.input_waiting()
+    flushed = s.graph.flush(0 if behind else post)
+    if flushed and behind:  # the next idle step relinearizes everything (Graph.settle)
+        s.graph.held = True
+        s.num_post_updates_left_out += 1
     s.sync_if_rebuilt()
     if flushed:
         s.reproj_cache = (s.reproj_state(), tri.filter_all_landmarks(s))
