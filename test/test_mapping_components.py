@@ -298,11 +298,10 @@ def test_a_measured_attitude_sets_the_tilt_of_a_prior_only_pose():
         assert abs(np.degrees(pr.wrap(pr.camera_yaw(img.T_fixed[:3, :3]) - 0.3))) < 0.5
 
 
-def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
-    """Past global_update_post_updates_max_poses a global update runs no extra iSAM2 steps."""
+def _spy_global_flushes(monkeypatch) -> list:
+    """Record (iSAM2 poses, extra iterations) of each Graph.flush made by a global update."""
     from cvdsfm_ros.core.mapping import updates
     from cvdsfm_ros.core.mapping.graph import Graph
-    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
     seen, inside = [], []
     graph_flush, global_flush = Graph.flush, updates.flush
 
@@ -320,6 +319,13 @@ def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
 
     monkeypatch.setattr(Graph, 'flush', graph_spy)
     monkeypatch.setattr(updates, 'flush', global_spy)
+    return seen
+
+
+def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
+    """Past global_update_post_updates_max_poses a global update runs no extra iSAM2 steps."""
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
+    seen = _spy_global_flushes(monkeypatch)
     feed(Mapper(MapperConfig(global_update_post_updates_max_poses=10)), prob)
     assert {it for n, it in seen if n <= 10} == {1}
     assert {it for n, it in seen if n > 10} == {0}
@@ -327,30 +333,15 @@ def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
 
 def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
     """Behind its input, a map past the bound leaves the extra steps to the next idle step."""
-    from cvdsfm_ros.core.mapping import updates
     from cvdsfm_ros.core.mapping.graph import Graph
     prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
-    seen, inside, settled = [], [], []
-    graph_flush, global_flush, graph_settle = Graph.flush, updates.flush, Graph.settle
-
-    def graph_spy(self, iterations=0):
-        if inside:
-            seen.append((self.num_isam_poses(), iterations))
-        return graph_flush(self, iterations)
-
-    def global_spy(s):
-        inside.append(1)
-        try:
-            return global_flush(s)
-        finally:
-            inside.pop()
+    seen, settled = _spy_global_flushes(monkeypatch), []
+    graph_settle = Graph.settle
 
     def settle_spy(self, n):
         settled.append(self.held)
         return graph_settle(self, n)
 
-    monkeypatch.setattr(Graph, 'flush', graph_spy)
-    monkeypatch.setattr(updates, 'flush', global_spy)
     monkeypatch.setattr(Graph, 'settle', settle_spy)
     m = Mapper(MapperConfig(global_update_post_updates_behind_max_poses=10))
     m.state.input_waiting = lambda: True
