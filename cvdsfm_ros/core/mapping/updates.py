@@ -18,10 +18,10 @@ poses while new input waits for the mapper (``MapState.input_waiting``, set by t
 node; offline nothing ever waits): a live graph that falls behind spends its time on the new
 images, and the next idle step (no input for a while) relinearizes every variable as iSAM2
 would (:meth:`Graph.settle`). In the ``default`` world (first 120 images) the extra steps were
-60% of the global updates' time (one cost 1.2x the update before it, median; 0.4-2.3x): each
-relinearizes thousands of variables (each relinearized pose
-takes in the landmarks it sees), and in a native profile 37% of iSAM2's time was GTSAM's
-``BayesTree::removePath``, whose list of orphaned cliques holds every landmark under the root.
+60% of the global updates' time (one cost 1.2x the update before it, median; 0.4-2.3x). Each
+relinearizes thousands of variables, as a relinearized pose takes in the landmarks it sees; in
+a native profile 37% of iSAM2's time was GTSAM's ``BayesTree::removePath``, whose list of
+orphaned cliques holds every landmark under the root.
 """
 
 from __future__ import annotations
