@@ -132,8 +132,9 @@ class MapperNode(Node):
         self.fixes, self.headings = self.inputs.fixes, self.inputs.headings
         self.gps_fallback: Dict[str, Tuple[float, Any]] = {}
         self.have_prior: set = set()
-        # images cross_view_prior said "no estimate" for before their features came
-        self.no_estimate: Dict[str, float] = {}
+        # images cross_view_prior said "no estimate" for before their features came (an
+        # ordered set: the oldest go first when it is full)
+        self.no_estimate: Dict[str, bool] = {}
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info)
         for v in self.vehicles.names:
             if self.cfg.odom_topic:
@@ -256,7 +257,7 @@ class MapperNode(Node):
         if self.cfg.use_gps and iid not in self.have_prior:
             # the GPS prior is made when the wait is over: the fix may come after the features;
             # no wait where cross_view_prior has said "no estimate" already
-            wait = 0.0 if self.no_estimate.pop(iid, None) is not None else self.cfg.prior_wait_s
+            wait = 0.0 if self.no_estimate.pop(iid, False) else self.cfg.prior_wait_s
             self.gps_fallback[iid] = (arrived_s + wait, None)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
@@ -321,7 +322,7 @@ class MapperNode(Node):
             deadline, prior = self.gps_fallback[iid]
             self.gps_fallback[iid] = (min(deadline, now), prior)
         elif iid not in self.stamps:  # its features are still to come
-            self.no_estimate[iid] = now
+            self.no_estimate[iid] = True
             while len(self.no_estimate) > _MAX_NO_ESTIMATE:  # features that never came
                 del self.no_estimate[next(iter(self.no_estimate))]
 
