@@ -322,6 +322,47 @@ def _spy_global_flushes(monkeypatch) -> list:
     return seen
 
 
+def test_each_registered_image_is_announced_before_the_global_update_after_it(monkeypatch):
+    """on_registered gets every new image in its step, before a global update that follows."""
+    from cvdsfm_ros.core.mapping import updates
+    prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
+    events, steps = [], []
+    global_flush, register = updates.flush, registration.register
+
+    def flush_spy(s):
+        events.append(('flush', None))
+        return global_flush(s)
+
+    def register_spy(s, img, *args):
+        ok = register(s, img, *args)
+        if ok:
+            events.append(('registered', img.obs.image_id))
+        return ok
+
+    monkeypatch.setattr(updates, 'flush', flush_spy)
+    monkeypatch.setattr(registration, 'register', register_spy)
+    m = Mapper(MapperConfig(global_update_fraction=0.2))
+    announced = {}
+
+    def hook(iid, p):
+        events.append(('announced', iid))
+        announced[iid] = p
+
+    m.on_registered = hook
+    feed(m, prob, on_step=steps.append)
+    registered = [iid for kind, iid in events if kind == 'registered']
+    assert len(registered) >= 15 and events.count(('flush', None)) >= 3
+    for k, (kind, iid) in enumerate(events):
+        if kind == 'registered':  # announced next, before any global update
+            assert events[k + 1] == ('announced', iid)
+    # the images that started the map too
+    assert set(announced) == {iid for r in steps for iid in r.registered + r.localized}
+    for r in steps:  # the step's own output holds an announced image only where it moved
+        for iid in set(r.changed) & set(r.registered) & set(announced):
+            assert np.abs(r.changed[iid].T_map_cam - announced[iid].T_map_cam).max() > 1e-3
+    assert all(p.cov6 is not None for p in announced.values())
+
+
 def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
     """Past global_update_post_updates_max_poses a global update runs no extra iSAM2 steps."""
     prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
@@ -348,6 +389,7 @@ def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
     feed(m, prob, final_steps=0)
     assert {it for n, it in seen if n <= 10} == {1}
     assert {it for n, it in seen if n > 10} == {0}
+    assert not settled  # no idle step while input waits: that input comes first
     left_out = m.status()['global_updates_behind_input']
     assert left_out == sum(1 for n, _ in seen if n > 10) > 0
     m.state.input_waiting = lambda: False

@@ -276,6 +276,8 @@ class MapperNodeConfig:
                                   'variables relinearized, marginals refreshed, GPS fallbacks '
                                   'due) runs after this long without one', min=0.01, max=60.0,
                                   read_only=True)
+    slow_step_log_s: float = _f(2.0, 'a mapper step that takes longer than this is logged with '
+                                'the time of each of its phases (0: never)', min=0.0, max=3600.0)
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,8 @@ class MapperNode(Node):
             self._rotate_save_dir()
             # behind the input, global updates leave their extra iSAM2 steps to idle time
             self.mapper.state.input_waiting = self._input_waiting
+            # a registered image goes out at once, before a global update that may follow
+            self.mapper.on_registered = self._publish_registered
         self.create_subscription(ImageFeatures, self.cfg.features_topic, self._on_features,
                                  FEATURES_QOS)
         self.create_subscription(ImageMatches, self.cfg.matches_topic, self._on_matches,
@@ -420,6 +422,7 @@ class MapperNode(Node):
             self.dirty = False
             try:
                 res = self.mapper.step()
+                self._log_if_slow(res)
                 changed = res.changed
                 poses = self.mapper.poses(with_covariance=False)
                 poses.update(changed)
@@ -447,10 +450,33 @@ class MapperNode(Node):
             self.points_pub.publish(points_to_cloud(
                 pts, self.datum.map_frame, self.get_clock().now().to_msg()))
 
-    def _publish_poses(self, poses: Dict[str, Any], changed: Any) -> None:
+    def _log_if_slow(self, res: Any) -> None:
+        """Log a step slower than slow_step_log_s with its phases (the node stalls that long)."""
+        if not self.cfg.slow_step_log_s or res.duration_s < self.cfg.slow_step_log_s:
+            return
+        phases = ', '.join(f'{k} {v:.2f}' for k, v in
+                           sorted(res.phases_s.items(), key=lambda kv: -kv[1]) if v >= 0.01)
+        self.get_logger().info(
+            f'slow {"idle " if res.idle else ""}step: {res.duration_s:.2f} s, '
+            f'{len(res.registered)} registered, {self.mapper.state.graph.num_isam_poses()} '
+            f'poses in iSAM2, {len(self._inbox)} inputs waiting; s: {phases}')
+
+    def _publish_registered(self, iid: str, p: Any) -> None:
+        """Publish an image the step has just registered (step thread, the lock held).
+
+        Its CameraPose and, once its vehicle's older images have a pose, its nav messages go
+        out now; the rest of the step (a global update may follow) publishes what moved.
+        """
+        try:
+            self._publish_poses({iid: p}, {iid: p}, locked=True)
+        except Exception as e:  # noqa: BLE001 - the node never dies on data
+            self.errors.record(e, 'publishing poses')
+
+    def _publish_poses(self, poses: Dict[str, Any], changed: Any, locked: bool = False) -> None:
         """Publish what changed: camera poses and paths always, new images on the nav topics.
 
-        See :mod:`cvdsfm_ros.nodes.nav_output` for the contract of each topic.
+        See :mod:`cvdsfm_ros.nodes.nav_output` for the contract of each topic. ``locked``:
+        the caller holds the step lock (and ``poses`` may be some images only: no paths).
         """
         from cvdsfm_ros.msg import CameraPose
         ids = [i for i in (list(poses) if changed is None else list(changed))
@@ -483,14 +509,19 @@ class MapperNode(Node):
                 continue
             p = poses[iid]
             if p.cov6 is None:  # held on the nav topics since its last change: its marginal now
-                with self.lock:
+                if locked:
                     p = self.mapper.pose(iid) or p
+                else:
+                    with self.lock:
+                        p = self.mapper.pose(iid) or p
             tf = self._publish_nav(vehicle, ns, p)
             if tf is not None:
                 tfs.append(tf)
         if tfs and self.tf_pub is not None:
             from tf2_msgs.msg import TFMessage
             self.tf_pub.publish(TFMessage(transforms=tfs))
+        if locked:
+            return
         for vehicle in sorted({self.vehicle_of.get(i) for i in ids} & set(self.path_pubs)):
             self._publish_path(vehicle, poses)
 
@@ -511,7 +542,9 @@ class MapperNode(Node):
             oldest[v] = min(oldest.get(v, self.stamps[iid]), self.stamps[iid])
         out, held = [], set()
         for iid in dict.fromkeys(list(ids) + sorted(self._order_held)):
-            if iid not in poses:
+            if iid not in poses:  # held, not among these poses (one image published alone)
+                if iid in self._order_held:
+                    held.add(iid)
                 continue
             v = self.vehicle_of.get(iid, '')
             (held.add if v in oldest and self.stamps[iid] > oldest[v] else out.append)(iid)

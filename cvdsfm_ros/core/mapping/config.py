@@ -151,6 +151,10 @@ class MapperConfig:
     global_update_post_updates_behind_max_poses: int = _f(
         50, 'the same bound while new input waits for the mapper (a live node behind its '
             'input): larger maps leave the extra calls to the next idle step', 0)
+    settle_updates: int = _f(2, 'iSAM2 update() calls of an idle step that relinearizes the '
+                                'held variables (each relinearizes every variable past the '
+                                'iSAM2 thresholds: in a large map the costliest update there '
+                                'is)', 1)
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')

@@ -61,7 +61,11 @@ class Mapper:
         self.last_update_s = 0.0
         self._reported: Dict[Hashable, np.ndarray] = {}
         self._new_input = False  # an image, prior or matches came since the last step
+        self._phases: Optional[Dict[str, float]] = None  # the running step's phase times
         self._settled_at = 0  # registrations at the last idle step
+        # Called with (image id, pose) as each image registers or is localized, inside step()
+        # and before the global update that may follow it: a live node publishes it at once.
+        self.on_registered: Optional[Callable[[Hashable, PoseResult], None]] = None
         # Unexpected exceptions in step(), per kind (type and where): never on clean data.
         self.errors: Dict[str, int] = {}
         self.last_error = ''
@@ -170,7 +174,8 @@ class Mapper:
         what was held (a full iSAM2 pass in a large map). While inputs keep coming, such a
         step relinearizes at most once per global-update interval (``global_update_fraction``
         of the registered images since the last time), so a stream of images that do not
-        register yet does not pay for one each.
+        register yet does not pay for one each, and never while more input waits
+        (``MapState.input_waiting``: a live node behind its input).
         A phase that raises an unexpected exception is logged with its traceback and
         counted (:attr:`errors`, the status); the step goes on with the next phase.
         """
@@ -179,27 +184,48 @@ class Mapper:
         s = self.state
         s.steps += 1
         new_input, self._new_input = self._new_input, False
+        self._phases = res.phases_s
         self._guarded(self._sync_cameras)
         self._guarded(self._register, res)
         self._guarded(po.place_waiting, s, res)
+        # idle: nothing placed, and no new input or enough registrations since the last idle
+        # step; never while more input waits (a live node behind it: that input comes first)
         idle = not (res.registered or res.prior_only) and (
             not new_input or s.num_registrations - self._settled_at >=
-            max(1.0, s.cfg.global_update_fraction * s.num_registrations))
+            max(1.0, s.cfg.global_update_fraction * s.num_registrations)) and \
+            not s.input_waiting()
         if idle:
             self._settled_at = s.num_registrations
+        res.idle = idle
         self._guarded(self._optimize, idle)
         self._guarded(self._refine, res)
         res.duration_s = time.perf_counter() - t0
         self.last_update_s = res.duration_s
         res.changed = self._guarded(self._changed_poses) or {}
+        self._phases = None
         return res
 
     def _guarded(self, phase: Callable, *args):
+        t0 = time.perf_counter()
         try:
             return phase(*args)
         except Exception as e:  # noqa: BLE001 - the mapper must survive any data
             self._record_error(e)
             return None
+        finally:
+            self._add_phase(getattr(phase, '__name__', 'phase').lstrip('_'), t0)
+
+    def _add_phase(self, name: str, t0: float) -> None:
+        if self._phases is not None:
+            self._phases[name] = self._phases.get(name, 0.0) + time.perf_counter() - t0
+
+    def _timed(self, name: str, fn: Callable, *args):
+        """Run one part of a phase, its time counted under ``name`` too (nested in the phase)."""
+        t0 = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            self._add_phase(name, t0)
 
     def _record_error(self, error: BaseException) -> None:
         """Count an unexpected step error; log its traceback the first time of its kind."""
@@ -226,11 +252,18 @@ class Mapper:
     def _register(self, res: StepResult) -> None:
         s = self.state
         if not s.initialized:
-            init.try_initialize(s, res)
+            self._initialize(res)
         if s.initialized:
             self._register_all(res)
-            if s.geo and s.cfg.seed_new_maps and init.try_initialize(s, res):
+            if s.geo and s.cfg.seed_new_maps and self._initialize(res):
                 self._register_all(res)
+
+    def _initialize(self, res: StepResult) -> bool:
+        """Try to start a map (or a new piece); announce its first images."""
+        n = len(res.registered)
+        ok = self._timed('initialize', init.try_initialize, self.state, res)
+        self._announce(res.registered[n:])
+        return ok
 
     def _register_all(self, res: StepResult) -> None:
         """Register images one by one; a global update falls due between two of them.
@@ -241,22 +274,42 @@ class Mapper:
         """
         s = self.state
         for _ in range(s.cfg.max_registrations_per_step - len(res.registered)):
+            n_reg, n_loc = len(res.registered), len(res.localized)
             if not registration.register_next(s, res):
                 break
+            self._announce(res.registered[n_reg:] + res.localized[n_loc:])
             if updates.global_update_due(s):
-                updates.flush(s)
+                self._timed('global_update', updates.flush, s)
+
+    def _announce(self, image_ids: List[Hashable]) -> None:
+        """Hand newly placed images to :attr:`on_registered` (their pose as :meth:`pose` gives).
+
+        The pose counts as reported: the step's ``changed`` holds it again only if it moved.
+        """
+        if self.on_registered is None:
+            return
+        for iid in image_ids:
+            p = self.pose(iid)
+            if p is None:
+                continue
+            self._reported[iid] = p.T_map_cam
+            try:
+                self.on_registered(iid, p)
+            except Exception as e:  # noqa: BLE001 - the caller's hook must not stop a step
+                LOG.warning('on_registered(%s) failed: %s', iid, e)
 
     def _optimize(self, idle: bool) -> None:
         s, c = self.state, self.state.cfg
         if not idle:
             if updates.global_update_due(s):
-                updates.flush(s)
-            s.graph.iterate(c.extra_updates)
+                self._timed('global_update', updates.flush, s)
+            self._timed('iterate', s.graph.iterate, c.extra_updates)
         else:  # idle time: flush, relinearize the held variables, refresh the marginals
-            updates.flush(s)
-            s.graph.settle(c.post_updates + 1)
+            self._timed('global_update', updates.flush, s)
+            self._timed('settle', s.graph.settle, c.settle_updates)
         s.sync_if_rebuilt()
-        s.covs.expire(s.graph, idle, c.covariance_refresh_per_step, c.covariance_refresh_idle)
+        self._timed('marginals', s.covs.expire, s.graph, idle, c.covariance_refresh_per_step,
+                    c.covariance_refresh_idle)
 
     def _refine(self, res: StepResult) -> None:
         s, c = self.state, self.state.cfg

@@ -108,6 +108,8 @@ class StepResult:
     localized: List[Hashable] = field(default_factory=list)
     rejected: List[Hashable] = field(default_factory=list)
     duration_s: float = 0.0
+    phases_s: Dict[str, float] = field(default_factory=dict)  # seconds per phase of the step
+    idle: bool = False  # an idle step: flush, relinearize what was held, refresh marginals
 
 
 @dataclass
