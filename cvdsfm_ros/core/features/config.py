@@ -17,7 +17,12 @@ class FeatureConfig:
     device: str = field(default='cpu', metadata={
         'help': 'torch device of the networks', 'choices': ('cpu', 'cuda')})
     num_threads: int = field(default=2, metadata={
-        'help': 'CPU threads of torch and OpenCV (0 leaves the library default)',
+        'help': 'CPU threads of torch (the learned features; 0 leaves the library default)',
+        'min': 0, 'max': 256})
+    opencv_threads: int = field(default=1, metadata={
+        'help': "threads of OpenCV's own parallel loops (SIFT, warps, RANSAC), set for the "
+                'process; 0 leaves the library default (all cores). On 2 cores SIFT on a '
+                '960x540 image took as long with 2 threads as with 1, for 1.4-1.5x the CPU',
         'min': 0, 'max': 256})
     weights_dir: str = field(default='', metadata={
         'help': 'folder holding the pretrained weights (flat or $TORCH_HOME layout); '

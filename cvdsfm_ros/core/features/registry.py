@@ -58,7 +58,8 @@ class Pipeline:
         if config.num_threads > 0:
             import torch  # here, not at import: the package's light modules need no torch
             torch.set_num_threads(config.num_threads)
-            cv2.setNumThreads(config.num_threads)
+        if config.opencv_threads > 0:
+            cv2.setNumThreads(config.opencv_threads)
         ext, mat = PRESETS[preset]
         self.extractor = EXTRACTORS[ext](config)
         self.matcher = MATCHERS[mat](config)
