@@ -155,6 +155,25 @@ def test_sigma_coverage_of_gaussian_errors():
     assert evaluate(est, ds).to_dict()['sigma_coverage']['fraction']['1'] < 0.1
 
 
+def test_yaw_error_is_the_turn_about_the_vertical_at_any_tilt():
+    """A tilt error of a near-nadir camera is no yaw error; a turn about the vertical is."""
+    def rot(axis: np.ndarray, a: float) -> np.ndarray:
+        k = np.asarray(axis, float) / np.linalg.norm(axis)
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * kx @ kx
+
+    ds = make_dataset(n_ground=0, n_aerial=1)
+    true = rot([1, 0, 0], math.radians(3.0)) @ R_NADIR_NORTH_UP  # 3 deg from nadir
+    ds.frames[0].T_map_cam[:3, :3] = true
+    est = truth_estimates(ds)
+    est[0].R_map_cam = rot([0, 1, 0], math.radians(0.5)) @ true  # tilt error across it
+    axis = np.degrees(wrap_angle_rad(yaw_of_rotation(est[0].R_map_cam) - yaw_of_rotation(true)))
+    assert abs(axis) > 5.0  # the optical axis' azimuth swings
+    assert evaluate(est, ds).to_dict()['yaw_error_deg']['max'] < 0.01
+    est[0].R_map_cam = rot([0, 0, 1], math.radians(-1.5)) @ est[0].R_map_cam
+    assert evaluate(est, ds).to_dict()['yaw_error_deg']['max'] == pytest.approx(1.5, abs=0.01)
+
+
 def test_yaw_sigma_coverage_of_gaussian_yaw_errors():
     """Yaw errors drawn from the published yaw variance: ~68/95/99.7 % within 1/2/3 sigma."""
     n = 3000

@@ -5,11 +5,11 @@ the estimated camera centres to the true ones, the per-image position error afte
 (min / mean / max, RMSE), coverage = estimated / input images per kind, and the mean
 reprojection error when the caller knows it. In addition, since this project's poses are
 georeferenced: the absolute error in the map frame without alignment (horizontal and
-vertical, median and 95th percentile), the yaw error (median, wrapped to [0, 180] degrees)
-where the true rotation is known, and the calibration of the reported covariances (fraction
-of images whose horizontal map-frame error lies inside the k-sigma ellipse of the reported
-covariance, for a 2-D Gaussian 1 - exp(-k^2 / 2) = 39.3 / 86.5 / 98.9 %). All also per kind
-and per mode.
+vertical, median and 95th percentile), the yaw error (median, wrapped to [0, 180] degrees;
+see :func:`yaw_error_rad`) where the true rotation is known, and the calibration of the
+reported covariances (fraction of images whose horizontal map-frame error lies inside the
+k-sigma ellipse of the reported covariance, for a 2-D Gaussian 1 - exp(-k^2 / 2) = 39.3 /
+86.5 / 98.9 %). All also per kind and per mode.
 
 Coverage counts an image as estimated whatever its mode (registered, localized, prior_only,
 gps); ``registered`` counts the images posed by reprojection: modes 'registered' and
@@ -31,7 +31,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from cvdsfm_ros.core.poses_io import PoseEstimate
-from cvdsfm_ros.core.types import AERIAL, GROUND, Dataset, Frame, yaw_of_rotation
+from cvdsfm_ros.core.types import AERIAL, GROUND, Dataset, Frame
 
 logger = logging.getLogger(__name__)
 
@@ -88,6 +88,18 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Option
     R = (u * e) @ vt  # noqa: N806
     s = float((d * e).sum() / var_s) if with_scale else 1.0
     return Similarity(s, R, mu_d - s * R @ mu_s)
+
+
+def yaw_error_rad(R_est: np.ndarray, R_true: np.ndarray) -> float:  # noqa: N803
+    """Return the yaw error of a camera: the turn about the vertical of R_est R_true^T (rad).
+
+    That is what the yaw entry of a pose covariance describes (the rotation about the map's
+    z axis, ROS order), at every tilt. The azimuth of the optical axis is not: a near-nadir
+    camera's turns by a large angle for a small tilt error (0.5 deg of tilt across a camera
+    3 deg from nadir: about 10 deg). Wrapped to (-pi, pi].
+    """
+    r = np.asarray(R_est, float) @ np.asarray(R_true, float).T
+    return wrap_angle_rad(math.atan2(r[1, 0], r[0, 0]))
 
 
 def wrap_angle_rad(a: float) -> float:
@@ -346,8 +358,7 @@ def evaluate(estimates: Sequence[PoseEstimate], dataset: Dataset,
         d = est_p[i] - gt[i]
         yaw = yaw_sigmas = None
         if est.R_map_cam is not None and f.T_map_cam is not None:
-            dy = wrap_angle_rad(yaw_of_rotation(np.asarray(est.R_map_cam)) -
-                                yaw_of_rotation(np.asarray(f.T_map_cam)[:3, :3]))
+            dy = yaw_error_rad(np.asarray(est.R_map_cam), np.asarray(f.T_map_cam)[:3, :3])
             yaw = abs(math.degrees(dy))
             var = est.var_yaw_rad2
             if var is not None and np.isfinite(var) and var > 0:
