@@ -33,7 +33,7 @@ def test_export_carries_the_run_inputs_into_the_bag(exported):
     from cvdsfm_ros.core.bag import BagReader, load_typestore
     from cvdsfm_ros.core.dataset_io import load_dataset
     from cvdsfm_ros.core.frames import mount_transform
-    from cvdsfm_ros.nodes.fixes import HeadingBuffer
+    from cvdsfm_ros.nodes.fixes import HeadingBuffer, HeightBuffer
     src, out = exported
     ds = load_dataset(out)
     ref = {f.name: f for f in load_dataset(src, gps='gt', gps_noise_m=3.0, seed=0).frames}
@@ -41,7 +41,7 @@ def test_export_carries_the_run_inputs_into_the_bag(exported):
     by_stamp = {(f.vehicle, f.stamp_ns): f for f in ds.frames}
     vehicles = NS(names=sorted({f.vehicle for f in ds.frames}), heading_max_age_s=0.5,
                   mount=lambda v: mount_transform([0, 0, 0], [0, 0, 0]))
-    headings = HeadingBuffer(vehicles)
+    headings, heights = HeadingBuffer(vehicles), HeightBuffer(vehicles)
     store = load_typestore()
     counts: dict = {}
     with BagReader(out / 'bag_mcap') as bag:
@@ -64,10 +64,37 @@ def test_export_carries_the_run_inputs_into_the_bag(exported):
                 assert abs(np.degrees(dyaw)) < 0.01
                 assert h.elevation_deg == pytest.approx(f.pitch_deg, abs=0.01)
                 assert h.roll_deg == pytest.approx(f.roll_deg or 0.0, abs=0.01)
-    assert counts == {'compressed': 63, 'camera_info': 63, 'fix': 63, 'heading': 63}
+            elif kind == 'height':  # what cvdsfm run takes as the camera's height
+                assert heights.add(vehicle, msg)
+                want = f.altitude_agl_m if f.kind == 'aerial' else f.camera_height_m
+                assert heights.nearest(vehicle, stamp) == pytest.approx(want, abs=1e-5)  # float32
+    assert counts == {'compressed': 63, 'camera_info': 63, 'fix': 63, 'heading': 63,
+                      'height': 63}
     for f in ds.frames:  # frames.csv holds the attitude the run gives the mapper
         assert f.pitch_deg == pytest.approx(ref[f.name].pitch_deg)
         assert f.camera_height_m == pytest.approx(ref[f.name].camera_height_m)
+
+
+def test_height_buffer_takes_ranges_and_refuses_what_is_no_height():
+    """A Range is a height within its limits near an image in time; others are counted."""
+    from cvdsfm_ros.nodes.fixes import HeightBuffer
+    from cvdsfm_ros.nodes.inputs import RejectCounter
+    rejects = RejectCounter(lambda _: None)
+    buf = HeightBuffer(NS(names=['g'], heading_max_age_s=0.5), rejects)
+
+    def rng(sec, r, lo=0.0, hi=0.0):
+        return NS(header=NS(stamp=NS(sec=sec, nanosec=0)), range=r, min_range=lo,
+                  max_range=hi)
+
+    assert buf.add('g', rng(10, 1.8)) and buf.add('g', rng(12, 2.2, 0.1, 5.0))
+    assert buf.nearest('g', 10 * 10 ** 9 + 4 * 10 ** 8) == pytest.approx(1.8)
+    assert buf.nearest('g', 11 * 10 ** 9) is None  # nothing within 0.5 s
+    for bad in (rng(13, float('nan')), rng(14, -1.0), rng(15, 6.0, 0.1, 5.0)):
+        assert not buf.add('g', bad)
+    assert not buf.add('other', rng(16, 1.0))  # not a vehicle of the graph
+    assert buf.nearest('g', 15 * 10 ** 9) is None
+    assert rejects.snapshot() == {'height: no height': 2, 'height: out of range': 1}
+    assert buf.nearest('g', 12 * 10 ** 9) == pytest.approx(2.2)
 
 
 def test_export_refuses_a_folder_in_use(exported, tmp_path):

@@ -187,8 +187,8 @@ def test_bags_hold_the_folder(world):
         with Reader(world / bag) as reader:
             topics = {c.topic for c in reader.connections}
             assert topics == {f'/{v}/{t}' for v in ('ground0', 'drone0')
-                              for t in ('image', 'camera_info', 'fix', 'heading')}
-            images, infos, fixes, headings, times = [], [], [], [], []
+                              for t in ('image', 'camera_info', 'fix', 'heading', 'height')}
+            images, infos, fixes, headings, heights, times = [], [], [], [], [], []
             for conn, stamp, raw in reader.messages():
                 msg = ts.deserialize_cdr(raw, conn.msgtype)
                 times.append(stamp)
@@ -201,11 +201,17 @@ def test_bags_hold_the_folder(world):
                     infos.append((key, msg))
                 elif conn.topic.endswith('/heading'):
                     headings.append((key, msg))
+                elif conn.topic.endswith('/height'):
+                    heights.append((key, msg))
                 else:
                     fixes.append((key, msg))
         assert times == sorted(times)
         assert [k for k, _ in images] == [(r['vehicle'], r['stamp_ns']) for r in rows]
         assert len(headings) == len(rows)
+        # the camera's height above the ground, as frames.csv and cvdsfm run have it
+        assert [k for k, _ in heights] == [(r['vehicle'], r['stamp_ns']) for r in rows]
+        assert np.allclose([m.range for _, m in heights],
+                           [float(r['altitude_agl_m']) for r in rows], atol=1e-3)
         for (key, img), (_, info), (_, fix), (_, imu), r in zip(images, infos, fixes,
                                                                 headings, rows):
             q = imu.orientation  # a yaw-only body orientation: the compass heading

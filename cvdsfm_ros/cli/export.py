@@ -12,7 +12,8 @@ folder of this project's own format, with the same GPS input ``cvdsfm run`` woul
   or PNG), ``camera_info``, ``fix`` (NavSatFix with its sigma) and ``heading`` (sensor_msgs/Imu:
   the camera's yaw with its sigma, pi where the dataset states none, and its roll and pitch
   when the dataset has a gimbal attitude; the camera is mounted on ``base_link`` without
-  rotation).
+  rotation) and ``height`` (sensor_msgs/Range: the camera's height above the ground where the
+  dataset gives it, a drone's relative altitude or a ground camera's height).
 
 Real sets often have no common clock (rendered views without a time, photos from a flight
 years apart): the images are re-timed in the dataset's time order, ``--period-s`` apart from
@@ -108,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
                             f.heading_sigma_rad or UNKNOWN_YAW_SIGMA_RAD,
                             image_format='jpeg' if path.suffix.lower() in ('.jpg', '.jpeg')
                             else 'png', tilt_rad=tilt,
-                            tilt_sigma_rad=np.radians(TILT_SIGMA_DEG))
+                            tilt_sigma_rad=np.radians(TILT_SIGMA_DEG),
+                            height_m=f.altitude_agl_m if f.kind == 'aerial'
+                            else f.camera_height_m)
     print(f'{len(frames)} images of {len(vehicles)} vehicles ({", ".join(vehicles)}), '
           f'{args.period_s:g} s apart, GPS: {gps_text}; world in {args.out}')
     return 0

@@ -206,14 +206,16 @@ def served_vehicles(serve: Any, vehicles: Any) -> set:
 def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: Any,
                               on_info: Callable[[str, Any], None],
                               on_image: Optional[Callable[[str, Any], None]] = None,
-                              image_vehicles: Optional[Any] = None) -> None:
+                              image_vehicles: Optional[Any] = None,
+                              heights: Optional[Any] = None) -> None:
     """Subscribe to every vehicle's fix, heading, camera info (and images when ``on_image``).
 
     Images are raw ``<image_topic>`` or ``<image_topic>/compressed`` with
     ``vehicles.compressed``, of ``image_vehicles`` only when given; the heading topic only when
-    ``vehicles.heading_topic`` is set.
+    ``vehicles.heading_topic`` is set, the height topic (sensor_msgs/Range) when
+    ``vehicles.height_topic`` is and ``heights`` takes it.
     """
-    from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix, Range
     for vehicle in vehicles.names:
         def sub(msg_type: Any, name: str, callback: Callable[[str, Any], None],
                 v: str = vehicle, qos: Any = SMALL_SENSOR_QOS) -> None:
@@ -230,6 +232,8 @@ def subscribe_vehicle_sensors(node: Node, vehicles: Any, fixes: Any, headings: A
         sub(NavSatFix, vehicles.fix_topic, fixes.add)
         if vehicles.heading_topic:
             sub(Imu, vehicles.heading_topic, headings.add)
+        if heights is not None and vehicles.height_topic:
+            sub(Range, vehicles.height_topic, heights.add)
 
 
 def run_node(node_factory: Callable[[], Node], args: Optional[List[str]] = None,

@@ -45,8 +45,14 @@ class VehiclesConfig:
     heading_topic: str = _f('heading', 'sensor_msgs/Imu under each namespace whose yaw is a '
                             'heading measurement (compass, dual-antenna GNSS) with its variance '
                             'in orientation_covariance[8]; empty: none', read_only=True)
-    heading_max_age_s: float = _f(1.0, 'a heading this close in time to an image is its heading',
-                                  min=0.0, max=60.0)
+    heading_max_age_s: float = _f(1.0, 'a heading (or height) this close in time to an image '
+                                  'is its heading (height)', min=0.0, max=60.0)
+    height_topic: str = _f('height', 'sensor_msgs/Range under each namespace: the camera\'s '
+                           'height above the ground (a downward rangefinder, an altimeter over '
+                           'the terrain); where one is near an image in time it is the height '
+                           'of its bird\'s-eye views and cross-view prior, instead of '
+                           'terrain.ground_camera_height_m or a drone\'s fix over the terrain; '
+                           'empty: none', read_only=True)
     fix_max_distance_m: float = _f(50000.0, 'fixes farther than this from the datum are '
                                    'rejected as bad input', min=1.0, max=2.0e7)
     fix_default_sigma_m: float = _f(5.0, 'horizontal sigma of a fix whose covariance is '

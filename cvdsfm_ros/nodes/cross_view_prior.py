@@ -95,7 +95,7 @@ class CrossViewPriorNode(Node):
             self.create_subscription(CameraPose, self.cfg.map_pose_topic,
                                      lambda m: self.map_poses.add(m.vehicle, m), RELIABLE_QOS)
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
-                                  self._on_image, self.served)
+                                  self._on_image, self.served, self.inputs.heights)
 
     def _on_info(self, vehicle: str, msg: Any) -> None:
         self.inputs.camera_info(vehicle, msg)
@@ -174,6 +174,9 @@ class CrossViewPriorNode(Node):
             heading, heading_sigma = coarse.yaw_rad, coarse.sigma_yaw_rad
         if kind != 'aerial':  # the camera's height above the road, as the mapper takes it
             altitude = self.terrain.camera_height_m
+        height_m = self.inputs.heights.nearest(vehicle, stamp_ns)
+        if height_m is not None:  # the height topic: the camera's own height above the ground
+            altitude = height_m
         pitch = view_pitch_rad(
             None if compass is None else compass.elevation_deg,
             self.map_poses.pitch(vehicle) if self.cfg.pitch_from_map else None,

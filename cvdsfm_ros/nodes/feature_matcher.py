@@ -134,7 +134,7 @@ class FeatureMatcher(Node):
 
     def _subscribe(self) -> None:
         subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
-                                  self._on_image, self.served)
+                                  self._on_image, self.served, self.inputs.heights)
         if self.served != set(self.vehicles.names):  # the others' images come as features
             from cvdsfm_ros.msg import ImageFeatures
             self.create_subscription(ImageFeatures, self.cfg.peer_features_topic,
@@ -218,7 +218,8 @@ class FeatureMatcher(Node):
         kind = self.kinds.get(vehicle, 'ground')
         fi = self.front.image(iid, vehicle, kind, image, K, None if fix is None else fix.enu_m,
                               None if heading is None else heading.yaw_rad,
-                              self._attitude(vehicle, kind, fix, heading))
+                              self._attitude(vehicle, kind, fix, heading,
+                                             self.inputs.heights.nearest(vehicle, stamp_ns)))
         with self.lock:
             earlier = self.seen.snapshot()
         matched = self.front.match(fi, earlier)
@@ -233,11 +234,13 @@ class FeatureMatcher(Node):
             self.get_logger().info(f'keeping the newest {self.cfg.max_kept_images} images for '
                                    'pair selection: older ones are forgotten from now on')
 
-    def _attitude(self, vehicle: str, kind: str, fix: Any, heading: Any) -> Any:
+    def _attitude(self, vehicle: str, kind: str, fix: Any, heading: Any,
+                  measured_height_m: Optional[float] = None) -> Any:
         """Return the camera's tilt and height above ground (bird's-eye views) where known.
 
-        The tilt comes from the IMU when it measured it; the height is the configured camera
-        height of a ground vehicle, or a drone's fix altitude above the terrain under it.
+        The tilt comes from the IMU when it measured it; the height is the measured one (the
+        height topic) where there is one, else the configured camera height of a ground
+        vehicle, or a drone's fix altitude above the terrain under it.
         """
         from cvdsfm_ros.core.features.frontend import Attitude
         height = None
@@ -245,6 +248,8 @@ class FeatureMatcher(Node):
             height = self.terrain.height_above(vehicle, kind, fix.enu_m, True, fix.sigma_h_m)
         if kind != 'aerial':
             height = self.terrain.camera_height_m
+        if measured_height_m is not None:
+            height = measured_height_m
         if heading is None or heading.elevation_deg is None or not height or height <= 0:
             return None
         return Attitude(heading.elevation_deg, heading.roll_deg or 0.0, float(height))

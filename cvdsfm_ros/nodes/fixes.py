@@ -210,6 +210,58 @@ class HeadingBuffer:
 
 
 @dataclass(frozen=True)
+class Height:
+    """One measurement of a camera's height above the ground under it."""
+
+    stamp_ns: int
+    height_m: float
+
+
+class HeightBuffer:
+    """Recent heights of each vehicle's camera above the ground, from sensor_msgs/Range.
+
+    A downward rangefinder, an altimeter over the terrain, or the known height of a mount: the
+    height of the bird's-eye views and of the cross-view prior where one lies within
+    ``heading_max_age_s`` of an image. A range that is not finite and positive, or outside
+    [min_range, max_range] where the message sets them, is refused and counted. Thread-safe.
+    """
+
+    def __init__(self, vehicles: Any, rejects: Optional[RejectCounter] = None,
+                 maxlen: int = 200) -> None:
+        self.max_age_s = float(vehicles.heading_max_age_s)
+        self.buf: Dict[str, Deque[Height]] = {v: collections.deque(maxlen=maxlen)
+                                              for v in vehicles.names}
+        self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
+        self.lock = threading.Lock()
+
+    def add(self, vehicle: str, msg: Any) -> bool:
+        """Store the range of a sensor_msgs/Range; return False (counted) when it is none."""
+        if vehicle not in self.buf:
+            return False
+        r, lo, hi = float(msg.range), float(msg.min_range), float(msg.max_range)
+        problem = None
+        if not np.isfinite(r) or r <= 0.0:
+            problem = ('no height', f'range {r} (not finite and positive)')
+        elif (lo > 0.0 and r < lo) or (hi > 0.0 and r > hi):
+            problem = ('out of range', f'range {r} outside [{lo}, {hi}]')
+        if problem is not None:
+            self.rejects.refuse('height', f'height of {vehicle}', problem)
+            return False
+        with self.lock:
+            insert_in_order(self.buf[vehicle], Height(stamp_to_ns(msg.header.stamp), r))
+        return True
+
+    def nearest(self, vehicle: str, stamp_ns: int) -> Optional[float]:
+        """Return the height (m) nearest ``stamp_ns`` within heading_max_age_s, else None."""
+        with self.lock:
+            best = min(self.buf.get(vehicle, ()), key=lambda h: abs(h.stamp_ns - stamp_ns),
+                       default=None)
+        if best is None or abs(best.stamp_ns - stamp_ns) > self.max_age_s * 1e9:
+            return None
+        return best.height_m
+
+
+@dataclass(frozen=True)
 class MapPose:
     """A vehicle's latest camera pose from the mapper, reduced to what a coarse prior needs."""
 

@@ -137,7 +137,8 @@ class MapperNode(Node):
         # images cross_view_prior said "no estimate" for before their features came (an
         # ordered set: the oldest go first when it is full)
         self.no_estimate: Dict[str, bool] = {}
-        subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info)
+        subscribe_vehicle_sensors(self, self.vehicles, self.fixes, self.headings, self._on_info,
+                                  heights=self.inputs.heights)
         for v in self.vehicles.names:
             if self.cfg.odom_topic:
                 from nav_msgs.msg import Odometry
@@ -206,13 +207,16 @@ class MapperNode(Node):
                 stamp_ns = stamp_to_ns(msg.header.stamp)
                 h = self.headings.nearest(vehicle, stamp_ns)
                 measured = h is not None and h.elevation_deg is not None  # the IMU's tilt
+                kind = self.kinds[vehicle]  # a drone's height above the ground, where measured
+                agl = self.inputs.heights.nearest(vehicle, stamp_ns) if kind == 'aerial' else None
                 obs = ImageObservation(
                     image_id=msg.image_id, vehicle=vehicle, kind=self.kinds[vehicle],
                     stamp_ns=stamp_ns, intrinsics=intr,
                     width_px=int(msg.image_width), height_px=int(msg.image_height),
                     keypoints=kp, pitch_down_deg=-h.elevation_deg if measured else
                     self.vehicles.pitch_down_deg(vehicle),
-                    roll_deg=h.roll_deg if measured else None, attitude_measured=measured)
+                    roll_deg=h.roll_deg if measured else None, attitude_measured=measured,
+                    altitude_agl_m=agl)
         except (ValueError, TypeError) as e:
             problem = ('malformed', str(e))
         if problem is not None:

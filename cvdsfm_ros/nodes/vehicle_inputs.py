@@ -1,4 +1,4 @@
-"""A node's vehicle inputs: the checks of :mod:`.inputs` with the fix and heading buffers."""
+"""A node's vehicle inputs: the checks of :mod:`.inputs` with fix, heading and height buffers."""
 
 from __future__ import annotations
 
@@ -7,13 +7,13 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer
+from cvdsfm_ros.nodes.fixes import FixBuffer, HeadingBuffer, HeightBuffer
 from cvdsfm_ros.nodes.inputs import (ErrorLog, RejectCounter, StampGate, camera_info_problem,
                                      image_input_problem)
 
 
 class VehicleInputs:
-    """A node's vehicle inputs: counters, calibrations, fixes, headings, image admission."""
+    """A node's vehicle inputs: counters, calibrations, fixes, headings, heights, admission."""
 
     def __init__(self, logger: Any, vehicles: Any, frame: Any) -> None:
         self.rejects = RejectCounter(logger.warn)
@@ -23,6 +23,7 @@ class VehicleInputs:
         self.max_image_pixels = int(vehicles.max_image_pixels)
         self.fixes = FixBuffer.for_vehicles(frame, vehicles, self.rejects)
         self.headings = HeadingBuffer(vehicles, self.rejects)
+        self.heights = HeightBuffer(vehicles, self.rejects)
 
     def camera_info(self, vehicle: str, msg: Any) -> None:
         """Take a CameraInfo as the vehicle's calibration, or refuse it (keeping the old one)."""

@@ -4,7 +4,8 @@ Per vehicle namespace ``/<vehicle>``: ``image`` (sensor_msgs/Image rgb8) or
 ``image/compressed`` (sensor_msgs/CompressedImage, png), ``camera_info``, ``fix``
 (sensor_msgs/NavSatFix, ENU diagonal covariance in m^2) and ``heading`` (sensor_msgs/Imu of the
 compass: the body's orientation with yaw = heading, its variance in orientation_covariance[8],
-roll and pitch not measured; no rates or accelerations). Messages are written in stamp order as
+roll and pitch not measured; no rates or accelerations) and, where a frame's height above the
+ground is known, ``height`` (sensor_msgs/Range). Messages are written in stamp order as
 frames arrive; header stamps are the frames' stamps.
 """
 
@@ -26,6 +27,7 @@ COMPRESSED_T = 'sensor_msgs/msg/CompressedImage'
 INFO_T = 'sensor_msgs/msg/CameraInfo'
 FIX_T = 'sensor_msgs/msg/NavSatFix'
 IMU_T = 'sensor_msgs/msg/Imu'
+RANGE_T = 'sensor_msgs/msg/Range'
 
 
 def camera_frame_id(vehicle: str) -> str:
@@ -78,8 +80,10 @@ class BagWriter:
                     heading_sigma_rad: Optional[float] = None,
                     image_format: str = 'rgb8; png compressed bgr8',
                     tilt_rad: Optional[Tuple[float, float]] = None,
-                    tilt_sigma_rad: float = 0.01) -> None:
+                    tilt_sigma_rad: float = 0.01, height_m: Optional[float] = None) -> None:
         """Write a frame's image, camera info, GNSS fix and compass heading at its stamp.
+
+        With ``height_m`` (the camera's height above the ground) also a sensor_msgs/Range.
 
         ``rgb`` may be just its shape's carrier when the bag is compressed: ``png`` holds the
         encoded image (``image_format`` names it, e.g. ``jpeg`` for a camera's own file).
@@ -137,3 +141,8 @@ class BagWriter:
                            angular_velocity=zero, angular_velocity_covariance=unknown,
                            linear_acceleration=zero, linear_acceleration_covariance=unknown)
             self._write(f'{ns}/heading', IMU_T, stamp_ns, imu)
+        if height_m is not None and np.isfinite(height_m) and height_m > 0:
+            rng = t[RANGE_T](header=header, radiation_type=t[RANGE_T].INFRARED,
+                             field_of_view=0.05, min_range=0.0, max_range=0.0,
+                             range=float(height_m), variance=0.0)
+            self._write(f'{ns}/height', RANGE_T, stamp_ns, rng)

@@ -154,7 +154,8 @@ def generate(out_dir: Path | str, config: SynthConfig, seed: int = 0, preset: st
             for w in writers:
                 w.write_frame(s.vehicle, s.stamp_ns, s.intrinsics, rgb, png,
                               (float(lat), float(lon), float(alt)), model.sigma_h_m,
-                              model.sigma_v_m, float(fx.heading_rad[k]), model.heading_sigma_rad)
+                              model.sigma_v_m, float(fx.heading_rad[k]), model.heading_sigma_rad,
+                              height_m=float(s.T_map_cam[2, 3]) - GROUND_HEIGHT_M)
             rows.append(_csv_row(frame, s, gps, fx.heading_rad[k], model, shift))
     result.seconds['render'] = time.perf_counter() - t0
     _write_csv(out_dir / 'frames.csv', rows)
