@@ -145,7 +145,34 @@ class Heading:
     msg: Any = field(default=None, compare=False, repr=False)  # the Imu it came from
 
 
-class HeadingBuffer:
+class _StampedBuffer:
+    """Per-vehicle measurements in stamp order, the one nearest an image's stamp (thread-safe).
+
+    Nearest within ``vehicles.heading_max_age_s``; refused inputs are counted in ``rejects``.
+    """
+
+    def __init__(self, vehicles: Any, rejects: Optional[RejectCounter] = None,
+                 maxlen: int = 200) -> None:
+        self.max_age_s = float(vehicles.heading_max_age_s)
+        self.buf: Dict[str, Deque[Any]] = {v: collections.deque(maxlen=maxlen)
+                                           for v in vehicles.names}
+        self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
+        self.lock = threading.Lock()
+
+    def _insert(self, vehicle: str, item: Any) -> None:
+        with self.lock:
+            insert_in_order(self.buf[vehicle], item)
+
+    def _nearest(self, vehicle: str, stamp_ns: int) -> Optional[Any]:
+        with self.lock:
+            best = min(self.buf.get(vehicle, ()), key=lambda h: abs(h.stamp_ns - stamp_ns),
+                       default=None)
+        if best is None or abs(best.stamp_ns - stamp_ns) > self.max_age_s * 1e9:
+            return None
+        return best
+
+
+class HeadingBuffer(_StampedBuffer):
     """Recent headings of each vehicle's camera, from sensor_msgs/Imu of the body (thread-safe).
 
     The body's orientation (yaw measured; roll and pitch as given, level when their variance
@@ -154,12 +181,8 @@ class HeadingBuffer:
 
     def __init__(self, vehicles: Any, rejects: Optional[RejectCounter] = None,
                  maxlen: int = 200) -> None:
+        super().__init__(vehicles, rejects, maxlen)
         self.mounts = {v: vehicles.mount(v)[:3, :3] for v in vehicles.names}
-        self.max_age_s = float(vehicles.heading_max_age_s)
-        self.buf: Dict[str, Deque[Heading]] = {v: collections.deque(maxlen=maxlen)
-                                               for v in vehicles.names}
-        self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
-        self.lock = threading.Lock()
 
     def add(self, vehicle: str, msg: Any) -> bool:
         """Store the heading of a sensor_msgs/Imu; return False (counted) when it has none."""
@@ -193,20 +216,13 @@ class HeadingBuffer:
             from cvdsfm_ros.core.features.ground_plane import tilt_of_rotation
             down, about = tilt_of_rotation(R_cam)
             elevation, roll_cam = -float(np.degrees(down)), float(np.degrees(about))
-        h = Heading(stamp_to_ns(msg.header.stamp), yaw_of_rotation(R_cam),
-                    float(np.sqrt(var)), elevation, roll_cam, msg)
-        with self.lock:
-            insert_in_order(self.buf[vehicle], h)
+        self._insert(vehicle, Heading(stamp_to_ns(msg.header.stamp), yaw_of_rotation(R_cam),
+                                      float(np.sqrt(var)), elevation, roll_cam, msg))
         return True
 
     def nearest(self, vehicle: str, stamp_ns: int) -> Optional[Heading]:
         """Return the heading nearest ``stamp_ns`` within heading_max_age_s, else None."""
-        with self.lock:
-            best = min(self.buf.get(vehicle, ()), key=lambda h: abs(h.stamp_ns - stamp_ns),
-                       default=None)
-        if best is None or abs(best.stamp_ns - stamp_ns) > self.max_age_s * 1e9:
-            return None
-        return best
+        return self._nearest(vehicle, stamp_ns)
 
 
 @dataclass(frozen=True)
@@ -217,7 +233,7 @@ class Height:
     height_m: float
 
 
-class HeightBuffer:
+class HeightBuffer(_StampedBuffer):
     """Recent heights of each vehicle's camera above the ground, from sensor_msgs/Range.
 
     A downward rangefinder, an altimeter over the terrain, or the known height of a mount: the
@@ -225,14 +241,6 @@ class HeightBuffer:
     ``heading_max_age_s`` of an image. A range that is not finite and positive, or outside
     [min_range, max_range] where the message sets them, is refused and counted. Thread-safe.
     """
-
-    def __init__(self, vehicles: Any, rejects: Optional[RejectCounter] = None,
-                 maxlen: int = 200) -> None:
-        self.max_age_s = float(vehicles.heading_max_age_s)
-        self.buf: Dict[str, Deque[Height]] = {v: collections.deque(maxlen=maxlen)
-                                              for v in vehicles.names}
-        self.rejects = rejects if rejects is not None else RejectCounter(lambda _: None)
-        self.lock = threading.Lock()
 
     def add(self, vehicle: str, msg: Any) -> bool:
         """Store the range of a sensor_msgs/Range; return False (counted) when it is none."""
@@ -247,18 +255,13 @@ class HeightBuffer:
         if problem is not None:
             self.rejects.refuse('height', f'height of {vehicle}', problem)
             return False
-        with self.lock:
-            insert_in_order(self.buf[vehicle], Height(stamp_to_ns(msg.header.stamp), r))
+        self._insert(vehicle, Height(stamp_to_ns(msg.header.stamp), r))
         return True
 
     def nearest(self, vehicle: str, stamp_ns: int) -> Optional[float]:
         """Return the height (m) nearest ``stamp_ns`` within heading_max_age_s, else None."""
-        with self.lock:
-            best = min(self.buf.get(vehicle, ()), key=lambda h: abs(h.stamp_ns - stamp_ns),
-                       default=None)
-        if best is None or abs(best.stamp_ns - stamp_ns) > self.max_age_s * 1e9:
-            return None
-        return best.height_m
+        best = self._nearest(vehicle, stamp_ns)
+        return None if best is None else best.height_m
 
 
 @dataclass(frozen=True)
