@@ -198,6 +198,39 @@ def test_mapper_falls_back_to_a_fix_that_came_after_the_features(ros_context):
 
 
 @pytest.mark.ros
+def test_mapper_takes_a_drones_height_from_the_height_topic(ros_context):
+    """A Range near a drone image's stamp is its height above the ground (its z prior)."""
+    import time
+    from sensor_msgs.msg import Range
+    from cvdsfm_ros.nodes.mapper import MapperNode
+    node = MapperNode()
+    try:
+        drone = next(v for v in node.vehicles.names if node.kinds[v] == 'aerial')
+        got = {}
+        for vehicle, height in ((drone, 37.5), (drone, None)):
+            msg = _features_at_datum_time(node)
+            msg.vehicle = vehicle
+            msg.header.stamp.sec += len(got) * 10
+            msg.image_id = f'{vehicle}/{msg.header.stamp.sec}'
+            if height is not None:
+                rng = Range(range=height)
+                rng.header.stamp = msg.header.stamp
+                assert node.inputs.heights.add(vehicle, rng)
+            node._on_features(msg)
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and msg.image_id not in got:
+                with node.lock:
+                    img = node.mapper.images.get(msg.image_id)
+                    if img is not None:
+                        got[msg.image_id] = img.obs.altitude_agl_m
+                time.sleep(0.05)
+        assert list(got.values()) == [pytest.approx(37.5), None]  # none near the second
+    finally:
+        node.close()
+        node.destroy_node()
+
+
+@pytest.mark.ros
 def test_mapper_places_from_gps_at_once_after_no_estimate(ros_context):
     """A "no estimate" answer of cross_view_prior ends the wait for a prior, in either order.
 
