@@ -120,5 +120,7 @@ def test_run_stopped_keeps_results_and_resumes(world, tmp_path, sig):
     names = [e.name for e in read_poses_csv(out / 'poses.csv')]
     assert len(names) == len(set(names)) >= 17
     assert json.loads((out / 'progress.json').read_text())['finished']
+    other = _run('--resume', out, '--set', 'mapping.seed=3')  # not taken silently
+    assert other.returncode == 2 and '--set mapping.seed=3 would not be taken' in other.stderr
     bad = _run('--resume', tmp_path / 'nothing')
     assert bad.returncode == 2 and 'not a run folder' in bad.stderr

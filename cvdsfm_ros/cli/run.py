@@ -145,6 +145,9 @@ def _resume_args(args: argparse.Namespace) -> tuple:
     if args.dataset is not None:
         raise CliError('--resume takes the dataset and options from the run folder; '
                        'give no dataset')
+    if getattr(args, 'set', None):
+        raise CliError('--resume continues the run with its own settings; --set '
+                       f'{" ".join(args.set)} would not be taken: start a new run for it')
     try:
         progress = RunStore(args.resume).read_progress()
     except RunStoreError as e:

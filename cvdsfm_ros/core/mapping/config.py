@@ -154,7 +154,8 @@ class MapperConfig:
     settle_updates: int = _f(2, 'iSAM2 update() calls of an idle step that relinearizes the '
                                 'held variables (each relinearizes every variable past the '
                                 'iSAM2 thresholds: in a large map the costliest update there '
-                                'is)', 1)
+                                'is; 1 on the default world: 0.75x the time, 189 instead of 196 '
+                                'registered, aligned mean 1.13 instead of 0.96 m)', 1)
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')
