@@ -12,6 +12,7 @@ latched PointCloud2 of the landmarks, a MapperStatus and /diagnostics.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import threading
 import time
@@ -210,7 +211,7 @@ class MapperNode(Node):
                 kind = self.kinds[vehicle]  # a drone's height above the ground, where measured
                 agl = self.inputs.heights.nearest(vehicle, stamp_ns) if kind == 'aerial' else None
                 obs = ImageObservation(
-                    image_id=msg.image_id, vehicle=vehicle, kind=self.kinds[vehicle],
+                    image_id=msg.image_id, vehicle=vehicle, kind=kind,
                     stamp_ns=stamp_ns, intrinsics=intr,
                     width_px=int(msg.image_width), height_px=int(msg.image_height),
                     keypoints=kp, pitch_down_deg=-h.elevation_deg if measured else
@@ -513,11 +514,8 @@ class MapperNode(Node):
                 continue
             p = poses[iid]
             if p.cov6 is None:  # held on the nav topics since its last change: its marginal now
-                if locked:
+                with contextlib.nullcontext() if locked else self.lock:
                     p = self.mapper.pose(iid) or p
-                else:
-                    with self.lock:
-                        p = self.mapper.pose(iid) or p
             tf = self._publish_nav(vehicle, ns, p)
             if tf is not None:
                 tfs.append(tf)

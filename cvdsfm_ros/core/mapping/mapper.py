@@ -206,21 +206,18 @@ class Mapper:
         return res
 
     def _guarded(self, phase: Callable, *args):
-        t0 = time.perf_counter()
         try:
-            return phase(*args)
+            return self._timed(getattr(phase, '__name__', 'phase').lstrip('_'), phase, *args)
         except Exception as e:  # noqa: BLE001 - the mapper must survive any data
             self._record_error(e)
             return None
-        finally:
-            self._add_phase(getattr(phase, '__name__', 'phase').lstrip('_'), t0)
 
     def _add_phase(self, name: str, t0: float) -> None:
         if self._phases is not None:
             self._phases[name] = self._phases.get(name, 0.0) + time.perf_counter() - t0
 
     def _timed(self, name: str, fn: Callable, *args):
-        """Run one part of a phase, its time counted under ``name`` too (nested in the phase)."""
+        """Run a phase, or a part of one, its time counted under ``name`` (parts nest)."""
         t0 = time.perf_counter()
         try:
             return fn(*args)
