@@ -504,7 +504,7 @@ class MapperNode(Node):
             msg.num_observations = int(p.num_observations)
             self.camera_pose_pub.publish(msg)
         new = self.nav_gate.take([(self.stamps[i], i, self.vehicle_of.get(i, ''))
-                                  for i in self._in_order(ids, poses)
+                                  for i in self._in_order(ids, poses, partial=locked)
                                   if self.vehicle_of.get(i) in self.pose_pubs],
                                  lambda i: i in poses and self._fix_inflation(i, poses[i]) == 1.0,
                                  time.monotonic(), self.cfg.nav_hold_s)
@@ -527,12 +527,15 @@ class MapperNode(Node):
         for vehicle in sorted({self.vehicle_of.get(i) for i in ids} & set(self.path_pubs)):
             self._publish_path(vehicle, poses)
 
-    def _in_order(self, ids: List[str], poses: Dict[str, Any]) -> List[str]:
+    def _in_order(self, ids: List[str], poses: Dict[str, Any],
+                  partial: bool = False) -> List[str]:
         """Return the posed images the nav topics may take now, holding the rest.
 
         An image waits while an older image of its vehicle has no pose yet, for at most
         nav_order_wait_s from that one's arrival: the nav topics take each vehicle's images in
         stamp order, so one that went out first would make the older one late (dropped).
+        With ``partial`` (``poses`` holds some images only) the held images not among them stay
+        held; otherwise a held image without a pose is let go, as before.
         """
         now = time.monotonic()
         for iid in [i for i in self._unposed if i in poses or
@@ -544,8 +547,8 @@ class MapperNode(Node):
             oldest[v] = min(oldest.get(v, self.stamps[iid]), self.stamps[iid])
         out, held = [], set()
         for iid in dict.fromkeys(list(ids) + sorted(self._order_held)):
-            if iid not in poses:  # held, not among these poses (one image published alone)
-                if iid in self._order_held:
+            if iid not in poses:  # ``partial``: some images only, the others stay held
+                if partial and iid in self._order_held:
                     held.add(iid)
                 continue
             v = self.vehicle_of.get(iid, '')
