@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cvdsfm_ros.core.dataset_io import (FRAMES_COLUMNS, DatasetError, dji_yaw_to_enu_rad,
-                                        load_dataset, parse_header_comments, write_frames_csv)
+from cvdsfm_ros.core.dataset_io import (FRAMES_COLUMNS, DatasetError, RealSetConfig,
+                                        dji_yaw_to_enu_rad, load_dataset, parse_header_comments,
+                                        write_frames_csv)
 from cvdsfm_ros.core.geodesy import LocalFrame
 from cvdsfm_ros.core.types import AERIAL, GROUND, yaw_of_rotation
 
@@ -196,6 +197,25 @@ def test_real_set_without_origin_uses_first_image(tmp_path):
     assert all(f.kind == GROUND and f.intrinsics is None for f in ds.frames)
 
 
+def test_relative_altitude_is_over_the_take_off_point_unless_rendered(tmp_path):
+    """A camera's RelativeAltitude is over its take-off point; a rendered row's over the ground."""
+    root = tmp_path / 'real'
+    (root / 'images').mkdir(parents=True)
+    (root / 'gt_gps.csv').write_text(
+        'image,lat,lon,alt,make,xmp_RelativeAltitude\n'
+        'a.jpg,10.0,20.0,40,DJI,+40.0\n'
+        'b.jpg,10.0001,20.0,12,synthetic,+12.0\n'
+        'c.jpg,10.0002,20.0,2,synthetic,+1.8\n')
+    a, b, c = load_dataset(root).frames
+    assert (a.kind, a.altitude_takeoff_m, a.altitude_agl_m) == (AERIAL, 40.0, None)
+    assert (b.kind, b.altitude_takeoff_m, b.altitude_agl_m) == (AERIAL, None, 12.0)
+    assert (c.kind, c.altitude_takeoff_m, c.altitude_agl_m) == (GROUND, None, None)
+    a, b, _ = load_dataset(root, config=RealSetConfig(relative_altitude_above='ground')).frames
+    assert (a.altitude_takeoff_m, a.altitude_agl_m) == (None, 40.0)
+    a, b, _ = load_dataset(root, config=RealSetConfig(relative_altitude_above='takeoff')).frames
+    assert (b.altitude_takeoff_m, b.altitude_agl_m) == (12.0, None)
+
+
 def test_dji_yaw_convention():
     """Compass yaw (CW from north, deg) maps to ENU yaw of the image top."""
     assert dji_yaw_to_enu_rad(0.0) == pytest.approx(math.pi / 2)   # north
@@ -233,7 +253,8 @@ def test_real_set_brighton():
         assert np.linalg.norm(f.gt_enu_m - [float(e), float(n), float(u)]) < 0.5
         assert f.gps_enu_m is None
         assert f.intrinsics.fx_px == pytest.approx(20.0 / 36.0 * 960)
-        assert f.altitude_agl_m > 30.0
+        # DJI's RelativeAltitude is over the take-off point, not over the ground under it
+        assert f.altitude_takeoff_m > 30.0 and f.altitude_agl_m is None
         assert ds.image_path(f).is_file()
     # DJI_0018: GimbalYaw +45 deg (north-east) -> ENU yaw 45 deg
     assert ds.frames[0].heading_rad == pytest.approx(math.radians(45.0))

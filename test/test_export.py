@@ -68,11 +68,19 @@ def test_export_carries_the_run_inputs_into_the_bag(exported):
                 assert heights.add(vehicle, msg)
                 want = f.altitude_agl_m if f.kind == 'aerial' else f.camera_height_m
                 assert heights.nearest(vehicle, stamp) == pytest.approx(want, abs=1e-5)  # float32
+    # a Range is the height over the ground: the real drones' heights over their take-off
+    # point (DJI's RelativeAltitude) are not one, and stay in frames.csv
+    with_height = [f for f in ref.values()
+                   if (f.altitude_agl_m if f.kind == 'aerial' else f.camera_height_m) is not None]
+    assert len(with_height) == 45 and all(f.name.startswith('DJI') == (f.altitude_takeoff_m
+                                                                       is not None)
+                                          for f in ref.values())
     assert counts == {'compressed': 63, 'camera_info': 63, 'fix': 63, 'heading': 63,
-                      'height': 63}
+                      'height': len(with_height)}
     for f in ds.frames:  # frames.csv holds the attitude the run gives the mapper
         assert f.pitch_deg == pytest.approx(ref[f.name].pitch_deg)
         assert f.camera_height_m == pytest.approx(ref[f.name].camera_height_m)
+        assert f.altitude_takeoff_m == ref[f.name].altitude_takeoff_m
 
 
 def test_height_buffer_takes_ranges_and_refuses_what_is_no_height():

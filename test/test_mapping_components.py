@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -19,11 +20,12 @@ from cvdsfm_ros.core.mapping import Mapper, MapperConfig, PriorObservation, Step
 from cvdsfm_ros.core.mapping import prior_factors as pf
 from cvdsfm_ros.core.mapping import priors as pr
 from cvdsfm_ros.core.mapping import registration, triangulation
+from cvdsfm_ros.core.mapping.factors import FactorSpec
 from cvdsfm_ros.core.mapping.observations import Observations
 from cvdsfm_ros.core.mapping.state import (PRIOR_ONLY, REGISTERED, ImageObservation,
                                            ImageRecord, ImageState, MapState)
 from cvdsfm_ros.core.mapping.tracks import projection_matrix
-from cvdsfm_ros.core.types import GROUND
+from cvdsfm_ros.core.types import AERIAL, GROUND
 from test_mapping import feed, make_problem
 
 
@@ -400,3 +402,79 @@ def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
     seen.clear()
     feed(offline, prob)  # nothing ever waits offline: every global update has its extra step
     assert {it for _, it in seen} == {1} and offline.status()['global_updates_behind_input'] == 0
+
+
+def test_rel_z_factor_error_and_jacobians():
+    """The take-off height term differences two camera heights; its jacobians are right."""
+    rng = np.random.default_rng(5)
+    ki, kj = gtsam.symbol('x', 0), gtsam.symbol('x', 1)
+    f = pr.rel_z_factor(ki, kj, 2.5, 0.5)
+    for _ in range(3):
+        Ti, Tj = (ga.pose_exp(rng.normal(0, [0.5, 0.5, 0.5, 10, 10, 10])) for _ in range(2))
+        v = gtsam.Values()
+        v.insert(ki, gtsam.Pose3(Ti))
+        v.insert(kj, gtsam.Pose3(Tj))
+        e = Ti[2, 3] - Tj[2, 3] - 2.5
+        assert f.error(v) == pytest.approx(0.5 * (e / 0.5) ** 2, rel=1e-9)
+        A, b = f.linearize(v).jacobian()
+        for n, (key, T) in enumerate(((ki, Ti), (kj, Tj))):
+            for c in range(6):
+                d = np.zeros(6)
+                d[c] = 1e-6
+                w = gtsam.Values(v)
+                w.update(key, gtsam.Pose3(T @ ga.pose_exp(d)))
+                de = (w.atPose3(ki).translation()[2] - w.atPose3(kj).translation()[2]) - \
+                    (Ti[2, 3] - Tj[2, 3])
+                assert A[0, 6 * n + c] == pytest.approx(de / 1e-6 / 0.5, abs=1e-4)
+
+
+def _drone(s, name, stamp, rel_m, gps_z):
+    o = ImageObservation(name, 'drone0', AERIAL, stamp, None, 640, 480, np.zeros((0, 2)),
+                         altitude_takeoff_m=rel_m)
+    img = ImageRecord(len(s.by_idx), o, s.cameras.for_image(o))
+    img.prior = PriorObservation(name, 0.0, 0.0, 0.0, np.diag([1.0, 1.0, 0.1]),
+                                 gps_enu_m=np.array([0.0, 0.0, gps_z]),
+                                 gps_sigma_m=np.array([3.0, 3.0, 3.0]))
+    s.images[name] = img
+    s.by_idx.append(img)
+    pf.terrain_sample(s, img)
+    return img
+
+
+def test_a_height_above_the_take_off_point_is_over_the_flight_s_take_off_height():
+    """A drone's relative altitude counts from where its flight's GPS puts its take-off point.
+
+    The ground under the drones lies at -37 m (a ground camera's GPS says so), the drones
+    took off 3 m lower and report 40 m over that point: their heights are near 0 m, not the
+    3 m that "40 m over the ground" gives. The map's own term ties two of them by their
+    altitudes' difference instead, whatever their take-off point's height.
+    """
+    s = MapState(MapperConfig())
+    s.geo = True
+    o = ImageObservation('car', 'car0', GROUND, 0, None, 640, 480, np.zeros((0, 2)))
+    car = ImageRecord(0, o, s.cameras.for_image(o))
+    car.prior = PriorObservation('car', 0.0, 0.0, 0.0, np.diag([1.0, 1.0, 0.1]),
+                                 gps_enu_m=np.array([0.0, 0.0, -37.0 + 2.0]),
+                                 gps_sigma_m=np.array([0.1, 0.1, 0.1]))
+    s.images['car'] = car
+    s.by_idx.append(car)
+    pf.terrain_sample(s, car)
+    drones = [_drone(s, f'd{i}', 10 + i, 40.0 + 0.5 * i, 0.5 * i + (-1) ** i * 0.5)
+              for i in range(8)]
+    assert len(s.terrain) == 1  # the drones say nothing of the ground under them
+    t0 = s.takeoff.height('drone0', exclude='d3')
+    assert t0.height_m == pytest.approx(-40.0, abs=0.7) and t0.sigma_m < 1.5
+    _, _, z, z_sigma = pf.kind_nominal(s, drones[3])
+    assert z == pytest.approx(1.5, abs=0.8) and z_sigma < 2.0
+    # in the map the GPS factors hold the take-off height: the prior is the terrain's alone
+    _, _, z_map, z_map_sigma = pf.kind_nominal(s, drones[3], in_map=True)
+    assert z_map == pytest.approx(-37.0 + 41.5, abs=0.6) and z_map_sigma > 4.0
+    assert pf.takeoff_specs(s, drones[3], drones[3].key) == []  # nothing registered yet
+    for d in drones[:2] + drones[4:]:
+        d.state = REGISTERED
+        s.graph.update([FactorSpec('pose_prior', (d.key,), {'T': np.eye(4).tolist(),
+                                                            'sigmas': [0.1] * 6})],
+                       {d.key: ga.pose3(np.eye(4))})
+    (link,) = pf.takeoff_specs(s, drones[3], drones[3].key)
+    assert link.kind == 'rel_z' and link.keys == (drones[3].key, drones[4].key)
+    assert link.data['dz'] == pytest.approx(-0.5)

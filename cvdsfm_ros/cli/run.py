@@ -279,7 +279,8 @@ def _process_one(pipe, ds, f, args, front) -> dict | None:
             image_id=f.name, vehicle=f.vehicle, kind=f.kind, stamp_ns=f.stamp_ns,
             image=image, intrinsics=f.intrinsics, gps_enu_m=f.gps_enu_m,
             gps_sigma_m=sigma, heading_rad=f.heading_rad, heading_sigma_rad=f.heading_sigma_rad,
-            altitude_agl_m=f.altitude_agl_m, pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
+            altitude_agl_m=f.altitude_agl_m, altitude_takeoff_m=f.altitude_takeoff_m,
+            pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
             camera_height_m=f.camera_height_m, mount_pitch_down_deg=f.mount_pitch_down_deg),
             features=None if front is None else front[0],
             estimate=None if front is None else front[1])

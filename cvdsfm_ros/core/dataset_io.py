@@ -41,7 +41,7 @@ FRAMES_COLUMNS = (
     'cy_px', 'gt_e_m', 'gt_n_m', 'gt_u_m', 'gt_qw', 'gt_qx', 'gt_qy', 'gt_qz', 'gt_lat_deg',
     'gt_lon_deg', 'gt_alt_m', 'gps_e_m', 'gps_n_m', 'gps_u_m', 'gps_sigma_h_m', 'gps_sigma_v_m',
     'heading_rad', 'heading_sigma_rad', 'altitude_agl_m', 'pitch_deg', 'roll_deg',
-    'camera_height_m')
+    'camera_height_m', 'altitude_takeoff_m')
 REAL_REQUIRED = ('image', 'lat', 'lon', 'alt')
 GpsSource = Union[str, Path, None]
 
@@ -62,6 +62,11 @@ class RealSetConfig:
     enu_check_tolerance_m: float = field(default=0.05, metadata={
         'help': 'warn when CSV ENU and LocalFrame(lat, lon, alt) differ by more', 'min': 0.0})
     aerial_vehicle: str = field(default='aerial0', metadata={'help': 'vehicle of aerial images'})
+    relative_altitude_above: str = field(default='auto', metadata={
+        'help': "what an aerial image's RelativeAltitude is measured from: 'takeoff' (a "
+                "drone's barometric altitude, as DJI writes it), 'ground' (the ground under "
+                "the camera) or 'auto' (ground for rendered rows, make 'synthetic'; else "
+                "takeoff)", 'choices': ('auto', 'takeoff', 'ground')})
     ground_vehicle: str = field(default='ground0', metadata={'help': 'vehicle of ground images'})
 
 
@@ -234,7 +239,8 @@ def _synthetic_frame(r: Dict[str, str], path: Path) -> Frame:
                      heading_rad=_opt(r, 'heading_rad'),
                      heading_sigma_rad=_opt(r, 'heading_sigma_rad'),
                      altitude_agl_m=_opt(r, 'altitude_agl_m'), pitch_deg=_opt(r, 'pitch_deg'),
-                     roll_deg=_opt(r, 'roll_deg'), camera_height_m=_opt(r, 'camera_height_m'))
+                     roll_deg=_opt(r, 'roll_deg'), camera_height_m=_opt(r, 'camera_height_m'),
+                     altitude_takeoff_m=_opt(r, 'altitude_takeoff_m'))
     except ValueError as e:
         raise DatasetError(f'{path}: {e}') from None
 
@@ -267,7 +273,8 @@ def write_frames_csv(dataset: Dataset, path: Union[str, Path]) -> None:
             w.writerow([f.name, f.kind, f.vehicle, int(f.stamp_ns), *intr,
                         *(fmt(v) for v in gt + q + lla + gps + sig_hv),
                         fmt(f.heading_rad), fmt(f.heading_sigma_rad), fmt(f.altitude_agl_m),
-                        fmt(f.pitch_deg), fmt(f.roll_deg), fmt(f.camera_height_m)])
+                        fmt(f.pitch_deg), fmt(f.roll_deg), fmt(f.camera_height_m),
+                        fmt(f.altitude_takeoff_m)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -437,8 +444,13 @@ def _real_frame(i: int, r: Dict[str, str], enu: np.ndarray, intr: Optional[Intri
     # gimbal attitude (DJI convention: pitch -90 = nadir), the input a real gimbal/IMU gives
     pitch = _opt(r, 'xmp_GimbalPitchDegree')
     roll = _opt(r, 'xmp_GimbalRollDegree')
+    above = cfg.relative_altitude_above
+    if above == 'auto':
+        above = 'ground' if (r.get('make') or '').strip().lower() == 'synthetic' else 'takeoff'
+    agl = rel if aerial and above == 'ground' else None
     return Frame(name=r['image'], kind=AERIAL if aerial else GROUND, vehicle=vehicle,
                  stamp_ns=stamp_ns, intrinsics=intr, gt_enu_m=np.array(enu, float),
-                 heading_rad=yaw, altitude_agl_m=rel if aerial else None,
+                 heading_rad=yaw, altitude_agl_m=agl,
+                 altitude_takeoff_m=rel if aerial and above == 'takeoff' else None,
                  pitch_deg=pitch, roll_deg=roll if pitch is not None else None,
                  camera_height_m=rel)

@@ -66,6 +66,7 @@ class ImageInput:
     heading_rad: Optional[float] = None
     heading_sigma_rad: Optional[float] = None
     altitude_agl_m: Optional[float] = None
+    altitude_takeoff_m: Optional[float] = None  # above the take-off point (barometric)
     pitch_deg: Optional[float] = None  # gimbal / IMU: optical-axis elevation (-90 = nadir)
     roll_deg: Optional[float] = None
     camera_height_m: Optional[float] = None  # above the ground under it (ground vehicles)
@@ -245,11 +246,25 @@ class LocalizationPipeline:
         return float(self.mapper.cfg.ground_camera_height_m)
 
     def _altitude_agl(self, item: ImageInput) -> Optional[float]:
-        """Return a drone's height above the terrain: its own, else its used GPS over it."""
+        """Return a drone's height above the terrain under it.
+
+        Its own where given; else its height above its take-off point over the take-off
+        height its flight's GPS altitudes give (that height itself where the terrain or the
+        GPS is unknown: the drone took off near the ground it maps); else its used GPS over
+        the terrain.
+        """
         if item.altitude_agl_m is not None or item.kind != 'aerial':
             return item.altitude_agl_m
         gps = item.gps_enu_m
-        if self.cfg.use_gps and gps is not None and len(gps) >= 3:
+        has_gps = self.cfg.use_gps and gps is not None and len(gps) >= 3
+        if item.altitude_takeoff_m is not None:
+            rel = float(item.altitude_takeoff_m)
+            if not has_gps or not self.terrain.has_data():
+                return rel
+            z0 = self.mapper.state.takeoff.height(item.vehicle, exclude=item.image_id)
+            z = float(gps[2]) if z0 is None else z0.height_m + rel
+            return self.terrain.height_above((gps[0], gps[1], z)) or rel
+        if has_gps:
             return self.terrain.height_above(gps)
         return None
 
@@ -277,7 +292,8 @@ class LocalizationPipeline:
             keypoints=fi.keypoints, altitude_agl_m=item.altitude_agl_m,
             pitch_down_deg=item.mount_pitch_down_deg if item.pitch_deg is None
             else -float(item.pitch_deg),
-            roll_deg=item.roll_deg, attitude_measured=item.pitch_deg is not None))
+            roll_deg=item.roll_deg, attitude_measured=item.pitch_deg is not None,
+            altitude_takeoff_m=item.altitude_takeoff_m))
         t0 = time.perf_counter()
         if estimate is None:
             try:

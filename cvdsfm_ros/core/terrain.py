@@ -174,3 +174,37 @@ class TerrainModel:
         n_eff = float(k.sum() ** 2 / (k ** 2).sum())
         sigma = math.sqrt(var + spread ** 2 / max(n_eff, 1.0) + self.floor_sigma_m ** 2)
         return TerrainHeight(z, sigma, SOURCE_DATA)
+
+
+class TakeoffHeights:
+    """The height of each drone's take-off point, from its images' GPS altitudes.
+
+    A barometric relative altitude (DJI's XMP ``RelativeAltitude``) is the height above the
+    point the drone took off from, not above the ground under it: on a real flight the two
+    differ by the take-off point's height against the mapped ground (on the Brighton set,
+    about 3 m). Each image with a GPS altitude and such a relative altitude gives one sample
+    of its vehicle's take-off height (GPS altitude minus relative altitude); an image's own
+    sample can be left out of the estimate used for its own prior, as with the terrain.
+    """
+
+    def __init__(self) -> None:
+        self._samples: Dict[str, Dict[Hashable, tuple]] = {}  # vehicle -> key -> (z, sigma)
+
+    def add_sample(self, vehicle: str, key: Hashable, height_m: float, sigma_m: float) -> bool:
+        """Add (or replace) a take-off height sample; non-finite values are refused."""
+        z, s = float(height_m), float(sigma_m)
+        if not (math.isfinite(z) and math.isfinite(s)) or s <= 0:
+            return False
+        self._samples.setdefault(vehicle, {})[key] = (z, s)
+        return True
+
+    def height(self, vehicle: str, exclude: Optional[Hashable] = None
+               ) -> Optional[TerrainHeight]:
+        """Return the vehicle's take-off height: inverse-variance mean of its samples."""
+        vals = [v for k, v in self._samples.get(vehicle, {}).items() if k != exclude]
+        if not vals:
+            return None
+        a = np.array(vals, float)
+        w = 1.0 / a[:, 1] ** 2
+        z = float((w * a[:, 0]).sum() / w.sum())
+        return TerrainHeight(z, float(np.sqrt(1.0 / w.sum())), SOURCE_DATA)

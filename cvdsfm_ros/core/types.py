@@ -77,6 +77,9 @@ class Frame:
     heading_rad: Optional[float] = None
     heading_sigma_rad: Optional[float] = None
     altitude_agl_m: Optional[float] = None
+    # A drone's height above its take-off point (barometric relative altitude), where that is
+    # what it reports rather than its height above the ground under it.
+    altitude_takeoff_m: Optional[float] = None
     # Camera attitude to gravity from a gimbal / IMU (optical-axis elevation, -90 = nadir;
     # roll about it) and the camera's height above the ground under it; None: unknown.
     pitch_deg: Optional[float] = None

@@ -37,7 +37,7 @@ class FactorSpec:
         return FactorSpec(d['kind'], tuple(int(k) for k in d['keys']), dict(d['data']))
 
 
-KINDS = ('proj', 'xy_yaw', 'tilt_z', 'rel_yaw', 'rel_xy', 'pose_prior', 'trans_prior',
+KINDS = ('proj', 'xy_yaw', 'tilt_z', 'rel_yaw', 'rel_xy', 'rel_z', 'pose_prior', 'trans_prior',
          'point_prior')
 
 
@@ -67,6 +67,8 @@ class FactorBuilder:
             return pr.rel_yaw_factor(s.keys[0], s.keys[1], d['dyaw'], d['sigma'])
         if s.kind == 'rel_xy':
             return pr.rel_xy_factor(s.keys[0], s.keys[1], d['dxy'], np.array(d['cov']))
+        if s.kind == 'rel_z':
+            return pr.rel_z_factor(s.keys[0], s.keys[1], d['dz'], d['sigma'])
         if s.kind == 'pose_prior':
             return ga.pose_prior(s.keys[0], np.array(d['T']), d['sigmas'])
         if s.kind == 'trans_prior':

@@ -95,6 +95,8 @@ def _image_json(img: ImageRecord) -> dict:
             'pitch_down_deg': None if o.pitch_down_deg is None else float(o.pitch_down_deg),
             'roll_deg': None if o.roll_deg is None else float(o.roll_deg),
             'attitude_measured': bool(o.attitude_measured),
+            'altitude_takeoff_m': None if o.altitude_takeoff_m is None
+            else float(o.altitude_takeoff_m),
             'intrinsics': None if intr is None else
             [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px],
             'prior': prior_to_json(img.prior), 'state': img.state.value,
@@ -261,7 +263,8 @@ def _restore_image(s: MapState, n: int, im: dict, arr: _Arrays) -> ImageRecord:
     o = ImageObservation(im['id'], im['vehicle'], im['kind'], im['stamp_ns'], intr,
                          im['width'], im['height'], arr[f'kp_{n}'],
                          im.get('altitude_agl_m'), im.get('pitch_down_deg'),
-                         im.get('roll_deg'), bool(im.get('attitude_measured', False)))
+                         im.get('roll_deg'), bool(im.get('attitude_measured', False)),
+                         im.get('altitude_takeoff_m'))
     img = ImageRecord(n, o, s.cameras.for_image(o), prior_from_json(im['id'], im['prior']),
                       ImageState(im['state']), im['n_map_matches'], im['steps_waited'],
                       int(im.get('failed_at', 0)), int(im.get('failed_reg', 0)),

@@ -1,7 +1,8 @@
 """The prior factors of an image (CVD-SfM Sec. III-C): what they say and how much they weigh.
 
 - the weak kind-specific tilt / height prior (a ground camera's mounting height or a drone's
-  AGL altitude above the terrain under it, its pitch from its mount or the kind's nominal one);
+  AGL altitude above the terrain under it, or its relative altitude above its take-off point;
+  its pitch from its mount or the kind's nominal one);
 - the cross-view x / y / yaw prior, weighted by ``lambda_t`` and the image's matches to the
   map (``alpha``), left out once a strongly supported PnP pose overruled it;
 - the GPS position;
@@ -13,13 +14,14 @@ The factor math is in :mod:`.priors`.
 
 from __future__ import annotations
 
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
 from cvdsfm_ros.core.mapping import priors as pr
 from cvdsfm_ros.core.mapping.factors import FactorSpec
 from cvdsfm_ros.core.mapping.state import REGISTERED, ImageRecord, MapState
+from cvdsfm_ros.core.terrain import TerrainHeight
 from cvdsfm_ros.core.types import AERIAL
 
 # z sigma of the weak prior of an image whose own GPS altitude is the only height known: its
@@ -41,6 +43,10 @@ def terrain_sample(s: MapState, img: ImageRecord) -> None:
     s_v = float(np.broadcast_to(np.asarray(p.gps_sigma_m, float), (3,))[2])
     if img.obs.kind == AERIAL:
         if img.obs.altitude_agl_m is None:
+            if img.obs.altitude_takeoff_m is not None:  # of the take-off point, not the terrain
+                s.takeoff.add_sample(img.obs.vehicle, img.obs.image_id,
+                                     g[2] - float(img.obs.altitude_takeoff_m),
+                                     float(np.hypot(s_v, c.aerial_relative_altitude_sigma_m)))
             return
         z, sig = g[2] - float(img.obs.altitude_agl_m), np.hypot(s_v, c.aerial_agl_sigma_m)
     else:
@@ -48,15 +54,18 @@ def terrain_sample(s: MapState, img: ImageRecord) -> None:
     s.terrain.add_sample(img.obs.image_id, g[:2], z, sig)
 
 
-def kind_nominal(s: MapState, img: ImageRecord,
-                 xy=None) -> Tuple[float, float, float, float]:
+def kind_nominal(s: MapState, img: ImageRecord, xy=None,
+                 in_map: bool = False) -> Tuple[float, float, float, float]:
     """(pitch_down_rad, tilt_sigma_rad, z_m, z_sigma_m) of the image's camera kind.
 
     z is the terrain height under the camera (``xy``, else its prior's position; see
     :class:`~cvdsfm_ros.core.terrain.TerrainModel`, the image's own GPS left out) plus the
     camera's height above it: a ground camera's mounting height, a drone's AGL altitude or
-    the nominal flight height. An image whose own GPS altitude is all that is known of
-    heights gets a free z here (its GPS factor sets it).
+    the nominal flight height. A drone that reports its height above its take-off point gets
+    that height over its take-off point instead (:func:`takeoff_height`; ``in_map``: for a
+    factor of the map, which holds the flight's GPS factors and ties its images' heights by
+    :func:`takeoff_specs`, over the terrain alone). An image whose own GPS altitude is all
+    that is known of heights gets a free z here (its GPS factor sets it).
     """
     c, p = s.cfg, img.prior
     if xy is None and p is not None:
@@ -71,6 +80,10 @@ def kind_nominal(s: MapState, img: ImageRecord,
         pitch, tilt = np.radians(c.aerial_pitch_deg), np.radians(c.aerial_tilt_sigma_deg)
         if img.obs.altitude_agl_m is not None:
             above, s_above = float(img.obs.altitude_agl_m), c.aerial_agl_sigma_m
+        elif img.obs.altitude_takeoff_m is not None:
+            terrain = takeoff_height(s, img, terrain, in_map)
+            above, s_above = float(img.obs.altitude_takeoff_m), \
+                c.aerial_relative_altitude_sigma_m
         else:
             above, s_above = c.aerial_altitude_m, c.aerial_z_sigma_m
     else:
@@ -83,6 +96,27 @@ def kind_nominal(s: MapState, img: ImageRecord,
     if terrain is None:
         return pitch, tilt, float(np.asarray(p.gps_enu_m, float)[2]), FREE_Z_SIGMA_M
     return pitch, tilt, terrain.height_m + above, float(np.hypot(s_above, terrain.sigma_m))
+
+
+def takeoff_height(s: MapState, img: ImageRecord, terrain: Optional[TerrainHeight],
+                   in_map: bool = False) -> Optional[TerrainHeight]:
+    """Return the height of a drone's take-off point, for its height above it.
+
+    From the GPS altitudes of the flight's other images (:class:`TakeoffHeights`; not
+    ``in_map``, where their GPS factors say it), joined by the assumption that it took off
+    near the ground under the camera (``terrain``, doubted by ``aerial_takeoff_sigma_m``);
+    either alone where the other is unknown.
+    """
+    own = None if in_map else s.takeoff.height(img.obs.vehicle, exclude=img.obs.image_id)
+    near = None
+    if terrain is not None:
+        sigma = float(np.hypot(terrain.sigma_m, s.cfg.aerial_takeoff_sigma_m))
+        near = TerrainHeight(terrain.height_m, sigma, terrain.source)
+    if own is None or near is None:
+        return own or near
+    w_own, w_near = own.sigma_m ** -2, near.sigma_m ** -2
+    z = (w_own * own.height_m + w_near * near.height_m) / (w_own + w_near)
+    return TerrainHeight(float(z), float((w_own + w_near) ** -0.5), own.source)
 
 
 def roll_of(img: ImageRecord) -> float:
@@ -103,12 +137,47 @@ def prior_pose(s: MapState, img: ImageRecord) -> np.ndarray:
     return T
 
 
-def weak_specs(s: MapState, img: ImageRecord, key: int, xy=None) -> List[FactorSpec]:
-    """Kind-specific weak roll/pitch and height prior (geo frame only)."""
-    pitch, tilt_sigma, z, z_sigma = kind_nominal(s, img, xy)
+def weak_specs(s: MapState, img: ImageRecord, key: int, xy=None,
+               in_map: bool = True) -> List[FactorSpec]:
+    """Kind-specific weak roll/pitch and height prior (geo frame only).
+
+    ``in_map``: a factor of the map (else of the image's own problem, see
+    :func:`kind_nominal`); the map's gets the take-off height term of the image too.
+    """
+    pitch, tilt_sigma, z, z_sigma = kind_nominal(s, img, xy, in_map)
     g = pr.gravity_in_camera(pitch, roll_of(img))
-    return [FactorSpec('tilt_z', (key,), {'g': g.tolist(), 'z': z, 'tilt_sigma': tilt_sigma,
-                                          'z_sigma': z_sigma})]
+    specs = [FactorSpec('tilt_z', (key,), {'g': g.tolist(), 'z': z, 'tilt_sigma': tilt_sigma,
+                                           'z_sigma': z_sigma})]
+    return specs + (takeoff_specs(s, img, key) if in_map else [])
+
+
+def takeoff_specs(s: MapState, img: ImageRecord, key: int) -> List[FactorSpec]:
+    """Tie a drone's height to its flight's nearest image in the map, by their altitudes.
+
+    Two heights above one take-off point differ by what the two relative altitudes differ
+    by, whatever the take-off point's own height: a chain of these terms holds the flight's
+    heights as one, and its GPS altitudes (each once, in its own factor) and the map's
+    geometry set that one height together.
+    """
+    o = img.obs
+    if o.kind != AERIAL or o.altitude_agl_m is not None or o.altitude_takeoff_m is None:
+        return []
+    best = None
+    for other in s.images.values():
+        q = other.obs
+        if other is img or other.state != REGISTERED or q.vehicle != o.vehicle or \
+                q.altitude_agl_m is not None or q.altitude_takeoff_m is None or \
+                not s.graph.has(other.key):
+            continue
+        dt = abs(int(q.stamp_ns) - int(o.stamp_ns))
+        if best is None or dt < best[0]:
+            best = (dt, other)
+    if best is None:
+        return []
+    nb = best[1]
+    return [FactorSpec('rel_z', (key, nb.key),
+                       {'dz': float(o.altitude_takeoff_m) - float(nb.obs.altitude_takeoff_m),
+                        'sigma': float(np.sqrt(2.0) * s.cfg.aerial_relative_altitude_sigma_m)})]
 
 
 def prior_specs(s: MapState, img: ImageRecord, key: int, neighbors: List[ImageRecord],

@@ -51,7 +51,8 @@ def place_waiting(m: MapState, res: StepResult) -> None:
 
 def place(m: MapState, img: ImageRecord) -> bool:
     """Solve an image's pose from its priors: ``img.T_fixed`` and ``img.cov_fixed`` (body)."""
-    specs = pf.weak_specs(m, img, _KEY) + pf.prior_specs(m, img, _KEY, [], alone=True)
+    specs = pf.weak_specs(m, img, _KEY, in_map=False) + \
+        pf.prior_specs(m, img, _KEY, [], alone=True)
     factors = ga.graph(m.builder.build(s) for s in specs)
     try:
         x = ga.batch_lm(factors, ga.values({_KEY: ga.pose3(pf.prior_pose(m, img))}),

@@ -166,6 +166,24 @@ def rel_xy_factor(ki: int, kj: int, dxy0: Sequence[float], cov2: np.ndarray):
     return ga.custom_factor(ga.gaussian_cov(cov2), [ki, kj], fn)
 
 
+def rel_z_factor(ki: int, kj: int, dz0: float, sigma: float):
+    """CustomFactor: (z_i - z_j) - dz0, two heights above one take-off point differenced."""
+    d0 = float(dz0)
+
+    def fn(this, values, jacobians):
+        Ti = values.atPose3(this.keys()[0]).matrix()
+        Tj = values.atPose3(this.keys()[1]).matrix()
+        e = np.array([Ti[2, 3] - Tj[2, 3] - d0])
+        if jacobians is not None:
+            Ji, Jj = np.zeros((1, 6)), np.zeros((1, 6))
+            Ji[0, 3:6] = Ti[2, 0:3]
+            Jj[0, 3:6] = -Tj[2, 0:3]
+            jacobians[0] = Ji
+            jacobians[1] = Jj
+        return e
+    return ga.custom_factor(ga.gaussian([sigma]), [ki, kj], fn)
+
+
 def prior_weight(coef: float, n_matches: int) -> float:
     """Paper's confidence weight w = 1 / (1 + coef N_matches)."""
     return 1.0 / (1.0 + coef * max(n_matches, 0))

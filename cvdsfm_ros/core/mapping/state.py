@@ -27,7 +27,7 @@ from cvdsfm_ros.core.mapping.factors import FactorBuilder, FactorSpec
 from cvdsfm_ros.core.mapping.graph import Graph
 from cvdsfm_ros.core.mapping.observations import Observations
 from cvdsfm_ros.core.mapping.tracks import Tracks
-from cvdsfm_ros.core.terrain import DemRaster, TerrainModel
+from cvdsfm_ros.core.terrain import DemRaster, TakeoffHeights, TerrainModel
 from cvdsfm_ros.core.types import Intrinsics
 
 LOG = logging.getLogger(__name__)
@@ -69,6 +69,9 @@ class ImageObservation:
     # are the camera's own, held by the tilt prior at measured_tilt_sigma_deg.
     roll_deg: Optional[float] = None
     attitude_measured: bool = False
+    # A drone's height above its take-off point (barometric relative altitude), when that is
+    # what it reports instead of its height above the ground under it.
+    altitude_takeoff_m: Optional[float] = None
 
 
 @dataclass
@@ -150,6 +153,7 @@ class MapState:
         self.cfg = c = config
         self.terrain = TerrainModel(c.ground_height_m, 0.0, dem, c.terrain_radius_m,
                                     c.terrain_floor_sigma_m)
+        self.takeoff = TakeoffHeights()
         self.builder = FactorBuilder(c.pixel_sigma_px, c.huber_k)
         self.graph = Graph(self.builder, c.relinearize_threshold, c.relinearize_skip,
                            c.max_rebuilds_per_step, c.post_updates,
