@@ -102,13 +102,13 @@ class MapperConfig:
     aerial_z_sigma_m: float = _f(50.0, 'weak z prior sigma, aerial cameras without an AGL '
                                        'altitude', 0.01)
     aerial_agl_sigma_m: float = _f(2.0, 'sigma of a drone\'s altitude above ground (AGL, e.g. '
-                                        'barometric relative altitude) against the terrain', 0.01)
+                                        'a rangefinder) against the terrain', 0.01)
     aerial_relative_altitude_sigma_m: float = _f(
         1.0, 'sigma of a drone\'s altitude above its take-off point (barometric, e.g. DJI '
         'RelativeAltitude)', 0.01)
     aerial_takeoff_sigma_m: float = _f(
-        5.0, 'sigma of a drone\'s take-off point height against the terrain under its camera, '
-        'used while its GPS altitudes give none', 0.01)
+        5.0, 'sigma of a drone\'s take-off point height against the terrain under its camera '
+        '(a weak prior; the flight\'s GPS and the map set it)', 0.01)
     aerial_pitch_deg: float = _f(90.0, 'nominal pitch below horizon, aerial (90 = nadir)',
                                  -90, 90)
     aerial_tilt_sigma_deg: float = _f(40.0, 'weak roll/pitch prior sigma, aerial', 0.1)
