@@ -318,6 +318,27 @@ def test_full_system_poses_in_geo_frame(full_run):
     assert np.mean(np.array(z) < 3.0) > 0.9
 
 
+def test_published_covariance_carries_the_map_s_anchoring(full_run):
+    """Each published position variance is the estimate's plus the anchoring's, x, y and z.
+
+    The anchoring is what the marginals leave out when the map's fixes and priors share an
+    error (a GNSS bias, the raster's georeferencing); the rotation block stays as it is.
+    """
+    m, prob, lonely = full_run
+    sigma = m.state.cfg.anchor_sigma_m
+    assert sigma > 0
+    n = 0
+    for i, r in m.poses().items():
+        own = m._estimate_of(m.images[i], True)
+        if own is None or own.cov6 is None:
+            continue
+        np.testing.assert_allclose(r.cov6[:3, :3] - sigma ** 2 * np.eye(3), own.cov6[:3, :3],
+                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(r.cov6[3:, :], own.cov6[3:, :], rtol=1e-9, atol=1e-15)
+        n += 1
+    assert n >= 0.9 * len(prob.images)
+
+
 def test_image_without_matches_is_prior_only(full_run):
     """No matches -> placed from its prior, mode prior_only, larger covariance."""
     m, prob, lonely = full_run
@@ -669,6 +690,7 @@ def _published_over_isam2(m: Mapper, res: StepResult) -> list:
         if r.mode != 'registered' or g.is_deferred(key) or r.cov6 is None:
             continue
         exact = ga.pose_cov_to_ros(g.marginal(key), r.T_map_cam[:3, :3])
+        exact[:3, :3] += m.state.cfg.anchor_sigma_m ** 2 * np.eye(3)  # published with it
         out.append(np.trace(r.cov6[:3, :3]) / np.trace(exact[:3, :3]))
     return out
 

@@ -65,9 +65,11 @@ def test_fleet_over_three_hosts_rides_out_a_link_outage(three_hosts, tmp_path):
     assert run.state['mapper']['images_received'] == published, (run.state, logs)
     assert 'repeated' not in run.state.get('refused', ''), run.state['refused']
     assert run.report is not None and run.report['estimated'] >= 38, (run.report, logs)
-    # 14-18 registered where counted, 8 runs of this and the previous matcher: the live
-    # graph is not deterministic, and 15 failed 3 of 15 runs; 12 leaves room
-    assert run.report['registered'] >= 12, run.report['registered']
+    # 11-18 registered where counted (9 runs of this and the previous matcher): the live
+    # graph is not deterministic, and the drone host's images arrive in one burst after the
+    # outage; 15 failed 3 of 15 runs and 12 one. A third of the images still says the map
+    # is built, which a broken path (none or a handful registered) would not
+    assert run.report['registered'] >= 8, run.report['registered']
     # the nav topic carries each vehicle's poses in stamp order only: an image localized after
     # a newer one of its vehicle (late, e.g. across the outage) is left out there by design
     assert all(v['messages'] >= 6 and v['rising'] for v in run.nav.values()), run.nav

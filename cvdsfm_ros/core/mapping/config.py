@@ -165,6 +165,10 @@ class MapperConfig:
     batch_every_n_images: int = _f(0, 'full LM refinement every n registrations (0 = never)', 0)
     batch_max_iterations: int = _f(20, 'iterations of the batch LM refinement', 1)
     compute_covariance: bool = _f(True, 'marginal covariances in poses()')
+    anchor_sigma_m: float = _f(0.5, 'sigma of the map frame\'s anchoring common to every pose '
+                                    '(a GNSS bias, the raster\'s georeferencing), which the '
+                                    'marginals, with each fix and prior independent, leave out: '
+                                    'added to each published position variance (x, y, z)', 0.0)
     joint_marginals_max_poses: int = _f(1000, 'with deferred updates: the marginals of all '
                                               'poses in one pass after each global update, up '
                                               'to this many poses (two dense (6 n)^2 '

@@ -332,6 +332,16 @@ class Mapper:
     # ------------------------------------------------------------------ outputs
     def _pose_of(self, img: ImageRecord, with_cov: bool) -> Optional[PoseResult]:
         s = self.state
+        r = self._estimate_of(img, with_cov)
+        geo = s.geo or s.alignment is not None  # the frame the anchoring is of
+        if r is not None and r.cov6 is not None and geo and s.cfg.anchor_sigma_m > 0:
+            cov = np.array(r.cov6, float)
+            cov[0:3, 0:3] += s.cfg.anchor_sigma_m ** 2 * np.eye(3)
+            r = PoseResult(r.T_map_cam, cov, r.mode, r.num_observations)
+        return r
+
+    def _estimate_of(self, img: ImageRecord, with_cov: bool) -> Optional[PoseResult]:
+        s = self.state
         if img.state == PRIOR_ONLY and not s.geo:
             T = pf.prior_pose(s, img)  # noqa: N806
             cov = None
