@@ -198,10 +198,15 @@ class TakeoffHeights:
         self._samples.setdefault(vehicle, {})[key] = (z, s)
         return True
 
-    def height(self, vehicle: str, exclude: Optional[Hashable] = None
-               ) -> Optional[TerrainHeight]:
-        """Return the vehicle's take-off height: inverse-variance mean of its samples."""
+    def height(self, vehicle: str, exclude: Optional[Hashable] = None,
+               prior: Optional[TerrainHeight] = None) -> Optional[TerrainHeight]:
+        """Return the vehicle's take-off height: inverse-variance mean of its samples.
+
+        ``prior`` (e.g. the terrain near the camera) joins them as one more sample.
+        """
         vals = [v for k, v in self._samples.get(vehicle, {}).items() if k != exclude]
+        if prior is not None:
+            vals.append((prior.height_m, prior.sigma_m))
         if not vals:
             return None
         a = np.array(vals, float)

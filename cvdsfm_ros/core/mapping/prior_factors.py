@@ -20,7 +20,7 @@ import numpy as np
 
 from cvdsfm_ros.core.mapping import priors as pr
 from cvdsfm_ros.core.mapping.factors import FactorSpec
-from cvdsfm_ros.core.mapping.state import REGISTERED, ImageRecord, MapState
+from cvdsfm_ros.core.mapping.state import REGISTERED, ImageObservation, ImageRecord, MapState
 from cvdsfm_ros.core.terrain import TerrainHeight
 from cvdsfm_ros.core.types import AERIAL
 
@@ -30,6 +30,11 @@ FREE_Z_SIGMA_M = 1e4
 # x/y variance of the x/y/yaw factor of a prior that is the GPS fix itself: its GPS factor
 # holds the position, this one only the heading
 GPS_XY_FREE_VAR_M2 = 1e8
+
+
+def over_takeoff(o: ImageObservation) -> bool:
+    """Tell whether a drone reports its height over its take-off point (not over the ground)."""
+    return o.kind == AERIAL and o.altitude_agl_m is None and o.altitude_takeoff_m is not None
 
 
 def terrain_sample(s: MapState, img: ImageRecord) -> None:
@@ -107,16 +112,13 @@ def takeoff_height(s: MapState, img: ImageRecord, terrain: Optional[TerrainHeigh
     near the ground under the camera (``terrain``, doubted by ``aerial_takeoff_sigma_m``);
     either alone where the other is unknown.
     """
-    own = None if in_map else s.takeoff.height(img.obs.vehicle, exclude=img.obs.image_id)
     near = None
     if terrain is not None:
         sigma = float(np.hypot(terrain.sigma_m, s.cfg.aerial_takeoff_sigma_m))
         near = TerrainHeight(terrain.height_m, sigma, terrain.source)
-    if own is None or near is None:
-        return own or near
-    w_own, w_near = own.sigma_m ** -2, near.sigma_m ** -2
-    z = (w_own * own.height_m + w_near * near.height_m) / (w_own + w_near)
-    return TerrainHeight(float(z), float((w_own + w_near) ** -0.5), own.source)
+    if in_map:
+        return near
+    return s.takeoff.height(img.obs.vehicle, exclude=img.obs.image_id, prior=near)
 
 
 def roll_of(img: ImageRecord) -> float:
@@ -160,14 +162,13 @@ def takeoff_specs(s: MapState, img: ImageRecord, key: int) -> List[FactorSpec]:
     geometry set that one height together.
     """
     o = img.obs
-    if o.kind != AERIAL or o.altitude_agl_m is not None or o.altitude_takeoff_m is None:
+    if not over_takeoff(o):
         return []
     best = None
     for other in s.images.values():
         q = other.obs
         if other is img or other.state != REGISTERED or q.vehicle != o.vehicle or \
-                q.altitude_agl_m is not None or q.altitude_takeoff_m is None or \
-                not s.graph.has(other.key):
+                not over_takeoff(q) or not s.graph.has(other.key):
             continue
         dt = abs(int(q.stamp_ns) - int(o.stamp_ns))
         if best is None or dt < best[0]:
