@@ -15,6 +15,7 @@ from cvdsfm_ros.core.mapping import (ImageObservation, Mapper, MapperConfig,
 from cvdsfm_ros.core.mapping import batch, covariance
 from cvdsfm_ros.core.mapping import priors as pr
 from cvdsfm_ros.core.mapping.graph import FactorSpec
+from cvdsfm_ros.core.mapping.mapper import phases_text
 from cvdsfm_ros.core.types import AERIAL, GROUND, Intrinsics, yaw_of_rotation
 
 W, H = 640, 480
@@ -337,6 +338,18 @@ def test_published_covariance_carries_the_map_s_anchoring(full_run):
         np.testing.assert_allclose(r.cov6[3:, :], own.cov6[3:, :], rtol=1e-9, atol=1e-15)
         n += 1
     assert n >= 0.9 * len(prob.images)
+
+
+def test_phase_times_add_up_over_the_steps(full_run):
+    """The status sums each phase over every step; the phases fit inside the steps' time."""
+    m, _, _ = full_run
+    totals = m.status()['phase_totals_s']
+    assert totals['step'] > 0.0 and totals['register'] > 0.0
+    top = ('sync_cameras', 'register', 'place_waiting', 'optimize', 'refine', 'changed_poses')
+    assert sum(totals.get(k, 0.0) for k in top) <= totals['step']
+    assert totals.get('global_update', 0.0) <= totals['register'] + totals.get('optimize', 0.0)
+    text = phases_text(totals)
+    assert text.startswith('step ') and 'register' in text
 
 
 def test_image_without_matches_is_prior_only(full_run):

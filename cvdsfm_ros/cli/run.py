@@ -352,6 +352,9 @@ def _write_outputs(pipe, ds, frames, out: Path, seconds: float, gps_text: str, a
             'images': len(frames), 'runtime_s': round(seconds, 1),
             'seconds_per_image': {k: float(np.median(v)) if v else None
                                   for k, v in pipe.timings_s.items()},
+            'seconds_total': {k: round(float(np.sum(v)), 2) for k, v in pipe.timings_s.items()},
+            'mapper_phases_s': {k: round(v, 2) for k, v in sorted(
+                pipe.mapper.phase_totals_s.items(), key=lambda kv: -kv[1])},
             'failed_images': len({f['image'] for f in failures}), 'failures': list(failures),
             'front_end_from_cache': int(cached), 'interrupted': interrupted,
             'latency_to_first_pose': pipe.latency_summary(),

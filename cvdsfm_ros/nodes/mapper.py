@@ -459,8 +459,8 @@ class MapperNode(Node):
         """Log a step slower than slow_step_log_s with its phases (the node stalls that long)."""
         if not self.cfg.slow_step_log_s or res.duration_s < self.cfg.slow_step_log_s:
             return
-        phases = ', '.join(f'{k} {v:.2f}' for k, v in
-                           sorted(res.phases_s.items(), key=lambda kv: -kv[1]) if v >= 0.01)
+        from cvdsfm_ros.core.mapping.mapper import phases_text
+        phases = phases_text(res.phases_s)
         self.get_logger().info(
             f'slow {"idle " if res.idle else ""}step: {res.duration_s:.2f} s, '
             f'{len(res.registered)} registered, {self.mapper.state.graph.num_isam_poses()} '
@@ -666,6 +666,7 @@ class MapperNode(Node):
     def _health(self) -> List[Report]:
         if self.mapper is None:
             return [('mapping', {}, {}, 'mapping core unavailable')]
+        from cvdsfm_ros.core.mapping.mapper import phases_text
         st = self._status  # as of the newest step: never waits for one
         values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'localized',
                                          'waiting', 'landmarks', 'pieces', 'global_updates',
@@ -677,6 +678,7 @@ class MapperNode(Node):
                       nav_without_odometry=self.nav_no_odom,
                       rejected_by_reason=self.rejects.snapshot(),
                       last_error=self.errors.last or st.get('last_error') or 'none',
+                      seconds_in_phases=phases_text(st.get('phase_totals_s') or {}),
                       **self.latency.summary())
         rising = {'rejected': self.rejects.total,
                   'errors': int(st.get('errors', 0)) + self.errors.total,

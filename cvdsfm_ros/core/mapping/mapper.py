@@ -49,6 +49,12 @@ from cvdsfm_ros.core.types import KINDS
 LOG = logging.getLogger(__name__)
 
 
+def phases_text(totals: Dict[str, float], min_s: float = 0.01) -> str:
+    """Return phase times as ``"step 12.3, register 8.1, ..."`` (largest first)."""
+    return ', '.join(f'{k} {v:.2f}' for k, v in sorted(totals.items(), key=lambda kv: -kv[1])
+                     if v >= min_s) or 'none'
+
+
 class Mapper:
     """Incremental SfM with cross-view priors on GTSAM iSAM2 (see the module docstring)."""
 
@@ -63,6 +69,9 @@ class Mapper:
         self._new_input = False  # an image, prior or matches came since the last step
         self._phases: Optional[Dict[str, float]] = None  # the running step's phase times
         self._settled_at = 0  # registrations at the last idle step
+        # Seconds per phase summed over every step (phases nest: "register" holds the global
+        # updates that fall due between two registrations), and the steps' own total.
+        self.phase_totals_s: Dict[str, float] = {}
         # Called with (image id, pose) as each image registers or is localized, inside step()
         # and before the global update that may follow it: a live node publishes it at once.
         self.on_registered: Optional[Callable[[Hashable, PoseResult], None]] = None
@@ -203,6 +212,9 @@ class Mapper:
         self.last_update_s = res.duration_s
         res.changed = self._guarded(self._changed_poses) or {}
         self._phases = None
+        totals = self.phase_totals_s
+        for name, sec in list(res.phases_s.items()) + [('step', time.perf_counter() - t0)]:
+            totals[name] = totals.get(name, 0.0) + sec
         return res
 
     def _guarded(self, phase: Callable, *args):
@@ -461,7 +473,8 @@ class Mapper:
                 'merged_landmarks': s.num_merged, 'global_updates': s.graph.num_flushes,
                 'global_updates_behind_input': s.num_post_updates_left_out,
                 'deferred_images': n_deferred, 'errors': self.num_errors,
-                'last_error': self.last_error, 'message': message}
+                'last_error': self.last_error, 'message': message,
+                'phase_totals_s': dict(self.phase_totals_s)}
 
     def observations(self) -> Dict[Hashable, ImageObservation]:
         """Return every image received so far: image id -> its observation."""
