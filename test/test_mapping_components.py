@@ -26,7 +26,7 @@ from cvdsfm_ros.core.mapping.state import (PRIOR_ONLY, REGISTERED, ImageObservat
                                            ImageRecord, ImageState, MapState)
 from cvdsfm_ros.core.mapping.tracks import projection_matrix
 from cvdsfm_ros.core.types import AERIAL, GROUND
-from test_mapping import feed, make_problem
+from test_mapping import feed, make_problem, position_errors
 
 
 @pytest.fixture(scope='module')
@@ -149,6 +149,30 @@ def test_triangulated_landmarks_reproject_and_bad_points_are_refused(run):
     assert triangulation.check_point(s, Ps, uv + [[0, 0], [0, 0], [25.0, 25.0]], centers,
                                      0.0) is None
     assert triangulation.check_point(s, Ps, uv, centers, 179.0) is None  # too small an angle
+
+
+def test_new_landmarks_are_capped_and_spread_over_the_image():
+    """A cap on the landmarks an image adds keeps them spread; the map stays accurate."""
+    rng = np.random.default_rng(0)
+    corner = rng.uniform(0, 80, (500, 2))  # one textured corner cell of 80 x 80 px
+    spread = rng.uniform(0, 1, (100, 2)) * [640, 480]
+    views = np.r_[np.full(500, 3), np.full(100, 2)]  # the corner's tracks are longer
+    pick = triangulation.spread_over_image(np.r_[corner, spread], views, 640, 480, 100)
+    assert len(pick) == 100 == len(set(pick))
+    assert sum(i < 500 for i in pick) <= 10  # not every slot to the corner
+    assert triangulation.spread_over_image(corner, np.full(500, 2), 640, 480, 50) == \
+        list(range(50))  # one cell: keypoint order
+    prob = make_problem(n_ground=16, n_aerial=4, n_points=2000, seed=1)
+    runs = {}
+    for cap in (0, 10):
+        m = Mapper(MapperConfig(max_new_landmarks_per_image=cap))
+        feed(m, prob)
+        runs[cap] = m
+    full, capped = runs[0].state, runs[10].state
+    assert len(capped.obs.tracks_of) < 0.7 * len(full.obs.tracks_of)
+    err = position_errors(runs[10], prob)
+    assert len(err) >= len(position_errors(runs[0], prob)) >= 0.85 * len(prob.images)
+    assert np.mean(list(err.values())) < 0.5
 
 
 # ---------------------------------------------------------------- prior gate

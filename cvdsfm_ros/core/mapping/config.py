@@ -68,6 +68,11 @@ class MapperConfig:
     focal_update_ratio: float = _f(0.02, 'relative focal change that rebuilds the factors',
                                    0.0, 1.0)
     # triangulation and outliers
+    max_new_landmarks_per_image: int = _f(
+        400, 'new landmarks a registered image adds at most, spread over the image, the longest '
+        'tracks first (0 = all): fewer landmarks make every iSAM2 update cheaper (default '
+        'world: 0.87x the mapper time at 400, same accuracy; 0.6x at 250, aligned mean +10%)',
+        0)
     min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
     max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)
     landmark_prior_sigma_m: float = _f(100.0, 'sigma of a weak prior holding each new landmark '

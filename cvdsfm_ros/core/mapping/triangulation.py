@@ -64,6 +64,7 @@ def triangulate_new(s: MapState, img: ImageRecord, T: np.ndarray,  # noqa: N803
             poses[i] = s.current_T(s.by_idx[i])
         return poses[i]
 
+    new: List[Tuple[np.ndarray, Dict[int, int]]] = []  # landmarks to create: (X, views)
     for kp in sorted(cand):
         if obs.lm_of[img.idx][kp] >= 0:
             continue
@@ -89,12 +90,39 @@ def triangulate_new(s: MapState, img: ImageRecord, T: np.ndarray,  # noqa: N803
         uv = np.stack([s.by_idx[i].obs.keypoints[free[i]] for i in ids])
         centers = np.stack([pose_of(i)[:3, 3] for i in ids])
         X = check_point(s, Ps, uv, centers, c.min_tri_angle_deg)  # noqa: N806
-        if X is None:
+        if X is not None:
+            new.append((X, free))
+    cap = c.max_new_landmarks_per_image
+    if cap and len(new) > cap:
+        new = [new[i] for i in spread_over_image(
+            img.obs.keypoints[[n[1][img.idx] for n in new]], [len(n[1]) for n in new],
+            img.obs.width_px, img.obs.height_px, cap)]
+    for X, free in new:  # noqa: N806
+        if any(obs.lm_of[i][k] >= 0 for i, k in free.items()):  # taken by an earlier one
             continue
         lm = s.new_landmark(vals, X, specs)
-        for i in ids:
+        for i in sorted(free):
             specs += s.observe(lm, s.by_idx[i], free[i])
     return specs
+
+
+def spread_over_image(uv: np.ndarray, views: Sequence[int], width_px: int, height_px: int,
+                      n: int, cells: Tuple[int, int] = (8, 6)) -> List[int]:
+    """Pick n of the points at pixels ``uv`` spread over the image; the most views first.
+
+    The image is cut into ``cells`` (columns, rows); each round takes the best remaining point
+    of every cell, so a textured corner cannot take every slot. Returns indices into ``uv``.
+    """
+    cx = np.clip((uv[:, 0] * cells[0] / max(width_px, 1)).astype(int), 0, cells[0] - 1)
+    cy = np.clip((uv[:, 1] * cells[1] / max(height_px, 1)).astype(int), 0, cells[1] - 1)
+    cell = cy * cells[0] + cx
+    order = np.lexsort((np.arange(len(uv)), -np.asarray(views), cell))  # by cell, best first
+    rank = np.empty(len(uv), int)
+    starts = np.r_[0, np.flatnonzero(np.diff(cell[order])) + 1]
+    for a, b in zip(starts, np.r_[starts[1:], len(order)]):
+        rank[order[a:b]] = np.arange(b - a)
+    pick = np.lexsort((np.arange(len(uv)), -np.asarray(views), rank))[:n]
+    return sorted(int(i) for i in pick)
 
 
 def merge_duplicates(s: MapState, img: ImageRecord, reg: Dict[int, ImageRecord]) -> None:
