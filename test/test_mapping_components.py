@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import gtsam
 import numpy as np
@@ -19,7 +20,7 @@ from cvdsfm_ros.core.adapters import gtsam_adapter as ga
 from cvdsfm_ros.core.mapping import Mapper, MapperConfig, PriorObservation, StepResult
 from cvdsfm_ros.core.mapping import prior_factors as pf
 from cvdsfm_ros.core.mapping import priors as pr
-from cvdsfm_ros.core.mapping import registration, triangulation
+from cvdsfm_ros.core.mapping import registration, triangulation, updates
 from cvdsfm_ros.core.mapping.factors import FactorSpec
 from cvdsfm_ros.core.mapping.observations import Observations
 from cvdsfm_ros.core.mapping.state import (PRIOR_ONLY, REGISTERED, ImageObservation,
@@ -173,6 +174,24 @@ def test_new_landmarks_are_capped_and_spread_over_the_image():
     err = position_errors(runs[10], prob)
     assert len(err) >= len(position_errors(runs[0], prob)) >= 0.85 * len(prob.images)
     assert np.mean(list(err.values())) < 0.5
+
+
+def test_a_mapper_behind_its_input_waits_longer_for_a_global_update():
+    """Due at the fraction; while input waits, at global_update_behind_factor times it."""
+    def state(n_new: int, waiting: bool, factor: float = 3.0):
+        cfg = MapperConfig(global_update_fraction=0.05, global_update_behind_factor=factor)
+        return SimpleNamespace(
+            cfg=cfg, graph=SimpleNamespace(defer=True, num_deferred_poses=lambda: n_new),
+            by_idx=[SimpleNamespace(state=REGISTERED)] * (100 + n_new),
+            input_waiting=lambda: waiting)
+
+    assert not updates.global_update_due(state(4, False))
+    assert updates.global_update_due(state(5, False))
+    assert not updates.global_update_due(state(5, True))
+    assert not updates.global_update_due(state(14, True))
+    assert updates.global_update_due(state(16, True))
+    assert updates.global_update_due(state(5, True, factor=1.0))
+    assert not updates.global_update_due(state(0, False))
 
 
 # ---------------------------------------------------------------- prior gate

@@ -152,6 +152,10 @@ class MapperConfig:
                                              'the images in it, or at an idle step (0 = every '
                                              'image at once, plain iSAM2)', 0.0, 10.0,
                                        read_only=True)
+    global_update_behind_factor: float = _f(
+        3.0, 'while new input waits for the mapper (a live node behind its input), a global '
+        'update waits for this many times global_update_fraction: the waiting images register '
+        'first (1 = never wait; offline nothing waits)', 1.0, 100.0)
     local_refine_iterations: int = _f(5, 'LM iterations of that local refinement', 1)
     global_update_post_updates: int = _f(1, 'extra iSAM2 update() calls after a global update '
                                             '(the new variables arrive locally refined)', 0)

@@ -31,12 +31,22 @@ from cvdsfm_ros.core.mapping.state import REGISTERED, MapState
 
 
 def global_update_due(s: MapState) -> bool:
-    """Deferred mode: whether the poses waiting for iSAM2 reach the set fraction."""
+    """Deferred mode: whether the poses waiting for iSAM2 reach the set fraction.
+
+    While new input waits for the mapper (a live node behind its input) the fraction is
+    ``global_update_behind_factor`` times larger: the waiting images register first, each
+    against the map as its last global update left it, and fewer global updates take more.
+    """
     if not s.graph.defer:
         return False
     n_new = s.graph.num_deferred_poses()
+    if n_new == 0:
+        return False
     n_map = sum(1 for i in s.by_idx if i.state == REGISTERED) - n_new
-    return n_new > 0 and n_new >= s.cfg.global_update_fraction * n_map
+    fraction = s.cfg.global_update_fraction
+    if s.cfg.global_update_behind_factor > 1.0 and s.input_waiting():
+        fraction *= s.cfg.global_update_behind_factor
+    return n_new >= fraction * n_map
 
 
 def flush(s: MapState) -> bool:
