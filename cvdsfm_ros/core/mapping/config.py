@@ -69,10 +69,11 @@ class MapperConfig:
                                    0.0, 1.0)
     # triangulation and outliers
     max_new_landmarks_per_image: int = _f(
-        400, 'new landmarks a registered image adds at most, spread over the image, the longest '
+        0, 'new landmarks a registered image adds at most, spread over the image, the longest '
         'tracks first (0 = all): fewer landmarks make every iSAM2 update cheaper (default '
-        'world: 0.87x the mapper time at 400, same accuracy; 0.6x at 250, aligned mean +10%)',
-        0)
+        'world at 400: 0.87x the mapper time, same accuracy; at 250: 0.6x, aligned mean +10%; '
+        'the real dev set at 400: GPS seeds 0 and 1 the same, seed 2 36 instead of 38 '
+        'registered, 2.14 instead of 2.02 m)', 0)
     min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
     max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)
     landmark_prior_sigma_m: float = _f(100.0, 'sigma of a weak prior holding each new landmark '
