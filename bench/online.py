@@ -687,11 +687,11 @@ def details(frames: Frames, off: dict, on: Online) -> List[str]:
     run = off.get('run', {})
     out.append(f'offline: {num(get(off, "estimated"), 0)} images with a pose, runtime '
                f'{run.get("runtime_s", "?")} s')
-    offline_phases = ', '.join(f'{k} {v:.1f}' for k, v in run.get('mapper_phases_s', {}).items()
-                               if v >= 0.05) or 'not in its report'
+    from cvdsfm_ros.core.mapping.mapper import phases_text
+    phases = run.get('mapper_phases_s')
     out.append(f'mapper seconds per phase, summed over its steps: online '
                f'{s.diag.get("mapper", {}).get("seconds_in_phases", "?")}; offline '
-               f'{offline_phases}')
+               f'{phases_text(phases) if phases else "not in its report"}')
     return out
 
 
