@@ -4,8 +4,8 @@ For each preset (``--presets``, default ``tiny small``) a synthetic world is ren
 ``--seed`` into ``--out`` (reused when its world.json is there), then:
 
 1. offline: ``cvdsfm run WORLD --out <preset dir>/offline --features sift+nn`` (reused when its
-   report.json was made with the same features; ``--rerun-offline`` runs it again); its
-   report.json is the offline figure;
+   report.json was made with the same features and settings; ``--rerun-offline`` runs it
+   again); its report.json is the offline figure;
 2. online, once per ``--rates`` value (default 1): the graph (tile_server, cross_view_prior,
    feature_matcher, mapper) starts with ``cvdsfm demo``'s parameters (``demo._params``: the
    feature_matcher queues 1000 frames per vehicle and drops the newest when full, so that every
@@ -72,6 +72,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -101,6 +102,10 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='folder of the worlds, runs and logs, reused (default: a temp folder, '
                    'removed at the end when all went well)')
     p.add_argument('--features', default='sift+nn', help='feature preset (default sift+nn)')
+    p.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                   help='a parameter for both runs, as cvdsfm run --set takes it (e.g. '
+                   'features.ransac_method=lo_ransac): offline with --set, online for every '
+                   'node that declares it (repeatable; runs in folders of their own)')
     p.add_argument('--rerun-offline', action='store_true',
                    help='run cvdsfm run again even when its report.json is there')
     p.add_argument('--quiet-s', type=float, default=8.0,
@@ -158,13 +163,34 @@ def read_frames(world: Path) -> Frames:
                   (stamps[-1] - stamps[0]) / 1e9 if stamps else 0.0)
 
 
-def offline(world: Path, out: Path, features: str, rerun: bool) -> Tuple[dict, float]:
+def settings_suffix(sets: List[str]) -> str:
+    """Return the folder suffix of a run with ``--set`` values ('' without)."""
+    if not sets:
+        return ''
+    import hashlib
+    return '_set' + hashlib.sha1('\n'.join(sets).encode()).hexdigest()[:8]
+
+
+def parse_sets(sets: List[str]) -> Dict[str, Any]:
+    """Return the ``--set`` values as typed ROS parameters (YAML scalars)."""
+    out = {}
+    for item in sets:
+        name, sep, value = item.partition('=')
+        if not sep or not name:
+            raise SystemExit(f'--set {item!r}: expected NAME=VALUE')
+        out[name.strip()] = yaml.safe_load(value)
+    return out
+
+
+def offline(world: Path, out: Path, features: str, rerun: bool,
+            sets: Sequence[str] = ()) -> Tuple[dict, float]:
     """Run (or reuse) ``cvdsfm run`` on the world; return its report.json and its runtime."""
     report = out / 'report.json'
     if report.exists() and not rerun:
         d = json.loads(report.read_text())
         run = d.get('run', {})
-        if run.get('features') == features and not run.get('interrupted'):
+        if run.get('features') == features and not run.get('interrupted') and \
+                list(run.get('settings') or []) == list(sets):
             log(f'reusing the offline run in {out} ({run.get("runtime_s", "?")} s when it ran)')
             return d, float(run.get('runtime_s') or float('nan'))
     shutil.rmtree(out, ignore_errors=True)
@@ -172,8 +198,9 @@ def offline(world: Path, out: Path, features: str, rerun: bool) -> Tuple[dict, f
     log(f'offline: cvdsfm run {world} --features {features} (log {out / "run.log"})')
     t0 = time.monotonic()
     with open(out / 'run.log', 'w') as f:
+        extra = [w for item in sets for w in ('--set', item)]
         rc = subprocess.run(cli('run', str(world), '--out', str(out), '--features', features,
-                                '--no-progress'),
+                                '--no-progress', *extra),
                             env=dict(os.environ), stdout=f, stderr=subprocess.STDOUT).returncode
     seconds = time.monotonic() - t0
     if rc != 0 or not report.exists():
@@ -323,9 +350,13 @@ class Monitor:
                         {k: dict(v) for k, v in s.diag.items()})
 
 
-def write_params(world: Path, run_dir: Path, features: str) -> Path:
-    """Write ``cvdsfm demo``'s parameter file for the run, without map saving."""
-    return graph_params(world, features, run_dir / 'params.yaml')
+def write_params(world: Path, run_dir: Path, features: str, sets: Sequence[str] = ()) -> Path:
+    """Write ``cvdsfm demo``'s parameter file for the run, without map saving.
+
+    ``--set`` values go to every node (``/**``); a node takes those it declares.
+    """
+    return graph_params(world, features, run_dir / 'params.yaml',
+                        {'/**': parse_sets(list(sets))} if sets else None)
 
 
 def wait_for_graph(launcher: Launcher, monitor: Monitor, timeout_s: float) -> None:
@@ -408,7 +439,7 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
     """Run the graph once with the replay at ``rate``; evaluate the newest poses."""
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
-    params = write_params(world, run_dir, args.features)
+    params = write_params(world, run_dir, args.features, args.set)
     recording = run_dir / 'poses.mcap'
     monitor.reset()
     monitor.watch_images(frames.vehicles, bool(json.loads(
@@ -727,15 +758,17 @@ def run(args: argparse.Namespace) -> int:
             base.mkdir(parents=True, exist_ok=True)
             world = world_dir(base, preset, args.seed) if given is None else given.resolve()
             frames = read_frames(world)
-            off, _ = offline(world, base / 'offline', args.features, args.rerun_offline)
+            suffix = settings_suffix(args.set)
+            off, _ = offline(world, base / f'offline{suffix}', args.features, args.rerun_offline,
+                             args.set)
             for rate in args.rates:
                 label = f'{preset} rate {rate:g}'
-                on = online(label, world, frames, base / f'online_r{rate:g}', rate, args,
+                on = online(label, world, frames, base / f'online_r{rate:g}{suffix}', rate, args,
                             monitor)
                 line, targets = row(preset, rate, frames, off, on)
                 rows.append(line)
                 print(f'\n## {preset} (seed {args.seed}), replay rate {rate:g}, features '
-                      f'{args.features}\n')
+                      f'{args.features}{"; " + ", ".join(args.set) if args.set else ""}\n')
                 print(HEADER)
                 print(RULE)
                 print(line)

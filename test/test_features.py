@@ -15,6 +15,7 @@ from cvdsfm_ros.core.features import weights as W
 from cvdsfm_ros.core.features.imageio import (decode_compressed, decode_ros_image, read_image,
                                               resize_longest, to_rgb8)
 from cvdsfm_ros.core.features.pairs import PairCandidate, select_pairs
+from cvdsfm_ros.core.features.types import FeatureError
 from cvdsfm_ros.core.features.verify import verify_matches
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
@@ -190,6 +191,26 @@ def test_verify_auto_and_errors():
                            idx[:60], model='homography', max_error_px=1.0)
     assert noise.geometry_type == 'none' and not noise.inliers.any()
     assert verify_matches(pa, pb, idx[:3]).geometry_type == 'none'
+
+
+@pytest.mark.parametrize('method', ['lo_ransac', 'magsac'])
+def test_verify_methods_separate_inliers_from_outliers(method):
+    """Both USAC variants find the essential matrix; an unknown method names the known ones."""
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-5, 5, (150, 2)), rng.uniform(8, 15, 150)]
+    xa, xb = X @ K.T, (X - [1.0, 0.2, 0.1]) @ K.T
+    pa, pb = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
+    pb[100:] = rng.uniform(0, 640, (50, 2))
+    idx = np.c_[np.arange(150), np.arange(150)]
+    v = verify_matches(pa, pb, idx, K, K, max_error_px=1.0, method=method)
+    assert v.geometry_type == 'essential'
+    assert v.inliers[:100].mean() > 0.95 and v.inliers[100:].mean() < 0.2
+    via_config = get_pipeline('sift+nn', FeatureConfig(ransac_method=method)).verify_points(
+        pa, pb, Matches(idx, np.ones(150, np.float32)), K, K)
+    assert via_config.num_inliers >= 95
+    with pytest.raises(FeatureError, match="'magsac', 'lo_ransac'"):
+        verify_matches(pa, pb, idx, K, K, method='prosac')
 
 
 def test_weights_sha256_rejects_corrupt_copy(tmp_path):

@@ -86,6 +86,8 @@ def graph_params(world: Path, features: str, path: Path,
                  overrides: Optional[Dict[str, Dict[str, Any]]] = None) -> Path:
     """Write the graph's parameter YAML for a synthetic world; ``overrides`` per node name.
 
+    ``overrides['/**']`` goes to every node (each takes the parameters it declares).
+
     Every image is processed (the feature_matcher queues up to 1000 per vehicle, refusing the
     newest beyond); the mapper saves no map unless an override gives it a ``save_dir``.
     """
@@ -108,8 +110,8 @@ def graph_params(world: Path, features: str, path: Path,
                             'queue_size': 1000},
         'mapper': {'save_dir': ''},
     }
-    for node, values in (overrides or {}).items():
-        nodes.setdefault(node, {}).update(values)
+    for node, values in (overrides or {}).items():  # '/**': every node
+        (common if node == '/**' else nodes.setdefault(node, {})).update(values)
     doc = {'/**': {'ros__parameters': common}}
     doc.update({n: {'ros__parameters': v} for n, v in nodes.items()})
     path.write_text(yaml.safe_dump(doc, sort_keys=False))

@@ -47,6 +47,11 @@ class FeatureConfig:
         'help': 'LightGlue early stopping (-1 disables)', 'min': -1.0, 'max': 1.0})
     lightglue_width_confidence: float = field(default=0.99, metadata={
         'help': 'LightGlue point pruning (-1 disables)', 'min': -1.0, 'max': 1.0})
+    ransac_method: str = field(default='magsac', metadata={
+        'help': "USAC variant of the two-view check: 'magsac' (MAGSAC++) or 'lo_ransac' "
+                "(OpenCV USAC_DEFAULT: 1.7x faster on the default world, which it placed less "
+                "well, aligned mean 1.25 instead of 0.96 m; it accepts more weak pairs)",
+        'choices': ('magsac', 'lo_ransac')})
     ransac_max_error_px: float = field(default=2.0, metadata={
         'help': 'USAC inlier threshold (epipolar distance or transfer error)',
         'min': 0.1, 'max': 50.0})

@@ -97,7 +97,8 @@ class Pipeline:
         return verify_matches(kp_a, kp_b, matches, K_a, K_b, model=model,
                               max_error_px=c.ransac_max_error_px, min_inliers=c.min_inliers,
                               confidence=c.ransac_confidence,
-                              max_iterations=c.ransac_max_iterations)
+                              max_iterations=c.ransac_max_iterations,
+                              method=c.ransac_method)
 
 
 _CACHE: Dict[Tuple[str, FeatureConfig], Pipeline] = {}

@@ -1,4 +1,4 @@
-"""Geometric verification of tentative matches with OpenCV USAC (MAGSAC++)."""
+"""Geometric verification of tentative matches with OpenCV USAC (LO-RANSAC or MAGSAC++)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ MODELS = ('auto', 'homography', 'essential', 'fundamental')
 _DEFAULT = FeatureConfig()
 # fewest correspondences each model needs
 _MIN_POINTS = {'homography': 4, 'essential': 5, 'fundamental': 8}
+# FeatureConfig.ransac_method -> OpenCV flag
+METHODS = {'magsac': cv2.USAC_MAGSAC, 'lo_ransac': cv2.USAC_DEFAULT}
 
 
 @dataclass(frozen=True)
@@ -63,8 +65,11 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
                    model: str = 'auto', max_error_px: float = _DEFAULT.ransac_max_error_px,
                    min_inliers: int = _DEFAULT.min_inliers,
                    confidence: float = _DEFAULT.ransac_confidence,
-                   max_iterations: int = _DEFAULT.ransac_max_iterations) -> Verified:
-    """Fit a homography / essential / fundamental matrix to the matches with USAC MAGSAC++.
+                   max_iterations: int = _DEFAULT.ransac_max_iterations,
+                   method: str = _DEFAULT.ransac_method) -> Verified:
+    """Fit a homography / essential / fundamental matrix to the matches with OpenCV USAC.
+
+    ``method`` is a key of :data:`METHODS`: 'magsac' (MAGSAC++) or 'lo_ransac' (USAC_DEFAULT).
 
     'auto' picks 'essential' when both ``K_a`` and ``K_b`` are given, else 'fundamental'.
     The essential matrix is fitted on normalised coordinates with the pixel threshold divided
@@ -74,6 +79,9 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
     """
     if model not in MODELS:
         raise FeatureError(f'unknown verification model {model!r}; known: {MODELS}')
+    if method not in METHODS:
+        raise FeatureError(f'unknown verification method {method!r}; known: {tuple(METHODS)}')
+    flag = METHODS[method]
     idx = matches.indices if isinstance(matches, Matches) else np.asarray(matches, np.int64)
     idx = idx.reshape(-1, 2)
     m = len(idx)
@@ -83,7 +91,7 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
         raise FeatureError('essential-matrix verification needs both K_a and K_b')
     if m < max(_MIN_POINTS[model], min_inliers, 1):
         return _rejected(m)  # too few to reach min_inliers: no model is fitted
-    # Enough iterations to find a model of min_inliers inliers with this confidence: MAGSAC
+    # Enough iterations to find a model of min_inliers inliers with this confidence: USAC
     # would otherwise search all max_iterations on a pair that has none (most rejected pairs).
     max_iterations = min(max_iterations, _iterations_for(min_inliers, m, _MIN_POINTS[model],
                                                          confidence))
@@ -91,16 +99,16 @@ def verify_matches(kp_a: np.ndarray, kp_b: np.ndarray,
     pb = np.asarray(kp_b, np.float64)[idx[:, 1]]
     try:
         if model == 'homography':
-            mat, mask = cv2.findHomography(pa, pb, cv2.USAC_MAGSAC, max_error_px,
+            mat, mask = cv2.findHomography(pa, pb, flag, max_error_px,
                                            maxIters=max_iterations, confidence=confidence)
         elif model == 'fundamental':
-            mat, mask = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, max_error_px,
+            mat, mask = cv2.findFundamentalMat(pa, pb, flag, max_error_px,
                                                confidence, max_iterations)
         else:
             K_a, K_b = np.asarray(K_a, np.float64), np.asarray(K_b, np.float64)  # noqa: N806
             f = 0.25 * (K_a[0, 0] + K_a[1, 1] + K_b[0, 0] + K_b[1, 1])
             na, nb = _normalise(pa, K_a), _normalise(pb, K_b)
-            mat, mask = cv2.findEssentialMat(na, nb, np.eye(3), cv2.USAC_MAGSAC, confidence,
+            mat, mask = cv2.findEssentialMat(na, nb, np.eye(3), flag, confidence,
                                              max_error_px / f, maxIters=max_iterations)
     except cv2.error:
         return _rejected(m)
