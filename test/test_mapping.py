@@ -604,7 +604,15 @@ def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
 
 @pytest.mark.slow
 def test_duplicate_landmarks_merge_where_pieces_meet():
-    """Even and odd ground images build two overlapping pieces; bridging images merge them."""
+    """Even and odd ground images build two overlapping pieces; bridging images merge them.
+
+    A merge moves a landmark's observations only where each reprojects within
+    ``max_reproj_px`` at the other landmark; with the landmarks held where they were
+    triangulated (``landmark_prior_sigma_m`` 100 m, the old default) 131 of them pass here.
+    At the default 1000 m each piece settles on its own priors and the two lie a few pixels
+    apart where they meet: 1 merge, but both pieces closer to the truth (0.52 m unmerged,
+    0.43 m with the merges, against 0.61 and 0.44 m).
+    """
     prob = make_problem(n_ground=30, n_aerial=0, n_points=3000, seed=8)
     n = len(prob.images)
     bridge = set(range(n - 6, n))
@@ -613,9 +621,12 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
         return max(a, b) in bridge or (a % 2) == (b % 2)
 
     prob.matches[:] = [mt for mt in prob.matches if keep(mt[0], mt[1])]
+    m = Mapper(MapperConfig())
+    feed(m, prob)
+    err_default = np.mean(list(position_errors(m, prob).values()))
     out, err = {}, {}
     for merge in (False, True):
-        m = Mapper(MapperConfig(merge_landmarks=merge))
+        m = Mapper(MapperConfig(merge_landmarks=merge, landmark_prior_sigma_m=100.0))
         feed(m, prob)
         st = m.status()
         out[merge] = st
@@ -626,6 +637,7 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
     assert out[True]['merged_landmarks'] > 20
     assert out[True]['landmarks'] < out[False]['landmarks'] - 20
     assert err[True] < err[False] < 1.0  # measured 0.44 m merged, 0.61 m not
+    assert err_default < err[True]  # measured 0.43 m
 
 
 @pytest.mark.slow
@@ -838,3 +850,38 @@ def test_lower_triangular_inverse_by_blocks():
         low = np.tril(rng.normal(size=(n, n))) / np.sqrt(n) + 2 * np.eye(n)
         inv = ga.lower_triangular_inverse(low, leaf)
         assert np.allclose(inv, np.tril(inv)) and np.allclose(inv, np.linalg.inv(low))
+
+
+def gps_priors(prob: Problem, sigma_m: float = 3.0, seed: int = 100) -> None:
+    """Replace the problem's priors by GPS fallbacks: fix = truth + noise, heading 5 deg."""
+    rng = np.random.default_rng(seed)
+    for i, p in list(prob.priors.items()):
+        gps = prob.T_gt[i][:3, 3] + rng.normal(0.0, sigma_m, 3) * [1.0, 1.0, 2.0]
+        cov = np.diag([sigma_m ** 2, sigma_m ** 2, np.radians(5.0) ** 2])
+        prob.priors[i] = PriorObservation(i, gps[0], gps[1], p.yaw_rad, cov, 0.5, gps_enu_m=gps,
+                                          gps_sigma_m=np.array([sigma_m, sigma_m,
+                                                                2.0 * sigma_m]),
+                                          from_gps=True)
+
+
+def test_a_ground_piece_takes_its_scale_from_its_gps_fixes():
+    """A ground-only road map with 3 m GPS fixes and no cross-view prior: scale from the fixes.
+
+    Its first pair's scale comes from a 2.5 m baseline between fixes good to 3 m; the fixes of
+    the images that follow must be able to rescale it. With each landmark held at 100 m where
+    it was triangulated (the old default) the landmarks, together, held the first scale: 8 of
+    the 40 images registered, mean error 3.9 m. The landmark prior is now 1000 m.
+    """
+    prob = make_problem(n_ground=40, n_aerial=0, n_points=4000, seed=0, radius_m=30.0)
+    gps_priors(prob)
+    m = Mapper(MapperConfig())
+    feed(m, prob)
+    poses = m.poses()
+    assert m.status()['registered'] >= 36
+    err, within3 = [], []
+    for i, r in poses.items():
+        d = r.T_map_cam[:2, 3] - prob.T_gt[i][:2, 3]
+        err.append(float(np.hypot(*d)))
+        within3.append(float(d @ np.linalg.solve(r.cov6[:2, :2], d)) <= 9.0)
+    assert np.mean(err) < 1.0, err
+    assert np.mean(within3) >= 0.9

@@ -76,10 +76,13 @@ class MapperConfig:
         'registered, 2.14 instead of 2.02 m)', 0)
     min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
     max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)
-    landmark_prior_sigma_m: float = _f(100.0, 'sigma of a weak prior holding each new landmark '
-                                              'where it was triangulated, so that one left with '
-                                              'degenerate views never makes the system '
-                                              'indeterminate (0 = none)', 0.0)
+    landmark_prior_sigma_m: float = _f(1000.0, 'sigma of a weak prior holding each new '
+                                               'landmark where it was triangulated, so that one '
+                                               'left with degenerate views never makes the '
+                                               'system indeterminate (0 = none); thousands of '
+                                               'them at 100 m held a map piece at the scale it '
+                                               'was first triangulated at (default world: '
+                                               'aligned mean 0.96 m, at 1000 m 0.76 m)', 0.0)
     merge_landmarks: bool = _f(True, 'merge landmarks that new matches show to be one point '
                                      '(where map pieces meet)')
     max_track_len: int = _f(50, 'union-find tracks longer than this are split', 2)
