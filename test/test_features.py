@@ -193,16 +193,21 @@ def test_verify_auto_and_errors():
     assert verify_matches(pa, pb, idx[:3]).geometry_type == 'none'
 
 
+def _two_view_matches(seed: int, n: int, n_inliers: int, baseline):
+    """Return K and n matches of two views of random points: the first n_inliers true."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-5, 5, (n, 2)), rng.uniform(8, 15, n)]
+    xa, xb = X @ K.T, (X - baseline) @ K.T
+    pa, pb = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
+    pb[n_inliers:] = rng.uniform(0, 640, (n - n_inliers, 2))
+    return K, pa, pb, np.c_[np.arange(n), np.arange(n)]
+
+
 @pytest.mark.parametrize('method', ['lo_ransac', 'magsac'])
 def test_verify_methods_separate_inliers_from_outliers(method):
     """Both USAC variants find the essential matrix; an unknown method names the known ones."""
-    rng = np.random.default_rng(3)
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    X = np.c_[rng.uniform(-5, 5, (150, 2)), rng.uniform(8, 15, 150)]
-    xa, xb = X @ K.T, (X - [1.0, 0.2, 0.1]) @ K.T
-    pa, pb = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
-    pb[100:] = rng.uniform(0, 640, (50, 2))
-    idx = np.c_[np.arange(150), np.arange(150)]
+    K, pa, pb, idx = _two_view_matches(3, 150, 100, [1.0, 0.2, 0.1])
     v = verify_matches(pa, pb, idx, K, K, max_error_px=1.0, method=method)
     assert v.geometry_type == 'essential'
     assert v.inliers[:100].mean() > 0.95 and v.inliers[100:].mean() < 0.2
@@ -402,13 +407,7 @@ def test_ransac_iterations_bounded_by_min_inliers(monkeypatch):
     assert V._iterations_for(15, 30, 5, 0.9999) == 291  # (1/2)^5 per draw
     assert V._iterations_for(15, 15, 5, 0.9999) == 1
     assert V._iterations_for(0, 30, 5, 0.9999) > 10 ** 9
-    rng = np.random.default_rng(2)
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    X = np.c_[rng.uniform(-5, 5, (120, 2)), rng.uniform(8, 15, 120)]
-    xa, xb = X @ K.T, (X - [1.0, 0.1, 0.0]) @ K.T
-    pa, pb = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
-    pb[80:] = rng.uniform(0, 640, (40, 2))
-    idx = np.c_[np.arange(120), np.arange(120)]
+    K, pa, pb, idx = _two_view_matches(2, 120, 80, [1.0, 0.1, 0.0])
     capped = verify_matches(pa, pb, idx, K, K, min_inliers=15)
     monkeypatch.setattr(V, '_iterations_for', lambda *a: 2 ** 31 - 1)
     full = verify_matches(pa, pb, idx, K, K, min_inliers=15)
