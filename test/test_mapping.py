@@ -606,12 +606,9 @@ def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
 def test_duplicate_landmarks_merge_where_pieces_meet():
     """Even and odd ground images build two overlapping pieces; bridging images merge them.
 
-    A merge moves a landmark's observations only where each reprojects within
-    ``max_reproj_px`` at the other landmark; with the landmarks held where they were
-    triangulated (``landmark_prior_sigma_m`` 100 m, the old default) 131 of them pass here.
-    At the default 1000 m each piece settles on its own priors and the two lie a few pixels
-    apart where they meet: 1 merge, but both pieces closer to the truth (0.52 m unmerged,
-    0.43 m with the merges, against 0.61 and 0.44 m).
+    Where they meet the two pieces lie a few pixels apart, each on its own priors: with a
+    merge bounded by 4 px (``max_reproj_px``, before ``merge_max_reproj_px``) 1 landmark
+    merged here and the mean error was 0.43 m; at the default 8 px 214 merge, 0.24 m.
     """
     prob = make_problem(n_ground=30, n_aerial=0, n_points=3000, seed=8)
     n = len(prob.images)
@@ -621,12 +618,9 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
         return max(a, b) in bridge or (a % 2) == (b % 2)
 
     prob.matches[:] = [mt for mt in prob.matches if keep(mt[0], mt[1])]
-    m = Mapper(MapperConfig())
-    feed(m, prob)
-    err_default = np.mean(list(position_errors(m, prob).values()))
     out, err = {}, {}
     for merge in (False, True):
-        m = Mapper(MapperConfig(merge_landmarks=merge, landmark_prior_sigma_m=100.0))
+        m = Mapper(MapperConfig(merge_landmarks=merge))
         feed(m, prob)
         st = m.status()
         out[merge] = st
@@ -634,10 +628,9 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
         assert st['pieces'] >= 2 and st['registered'] >= 0.9 * n
         assert st['mean_reprojection_px'] < 1.0
     assert out[False]['merged_landmarks'] == 0
-    assert out[True]['merged_landmarks'] > 20
-    assert out[True]['landmarks'] < out[False]['landmarks'] - 20
-    assert err[True] < err[False] < 1.0  # measured 0.44 m merged, 0.61 m not
-    assert err_default < err[True]  # measured 0.43 m
+    assert out[True]['merged_landmarks'] > 100
+    assert out[True]['landmarks'] < out[False]['landmarks'] - 100
+    assert err[True] < 0.8 * err[False] < 1.0  # measured 0.24 m merged, 0.52 m not
 
 
 @pytest.mark.slow

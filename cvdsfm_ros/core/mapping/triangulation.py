@@ -41,10 +41,14 @@ def check_point(s: MapState, Ps: np.ndarray, uv: np.ndarray, centers: np.ndarray
 
 
 def reprojects(s: MapState, img: ImageRecord, T: np.ndarray, X: np.ndarray,  # noqa: N803
-               kp: int) -> bool:
-    """Whether point X lies in front of img (at pose T) within max_reproj_px of keypoint kp."""
+               kp: int, max_px: Optional[float] = None) -> bool:
+    """Whether point X lies in front of img (at pose T) within max_px of keypoint kp.
+
+    ``max_px`` defaults to ``max_reproj_px``.
+    """
     p, z = project(projection_matrix(s.K(img), T), X[None])
-    return bool(z[0] > 0 and np.linalg.norm(p[0] - img.obs.keypoints[kp]) <= s.cfg.max_reproj_px)
+    limit = s.cfg.max_reproj_px if max_px is None else max_px
+    return bool(z[0] > 0 and np.linalg.norm(p[0] - img.obs.keypoints[kp]) <= limit)
 
 
 def triangulate_new(s: MapState, img: ImageRecord, T: np.ndarray,  # noqa: N803
@@ -130,7 +134,10 @@ def merge_duplicates(s: MapState, img: ImageRecord, reg: Dict[int, ImageRecord])
 
     A match between a keypoint of img on landmark A and a neighbour's keypoint on landmark
     B != A proposes A = B; B's observations move to A when each of them reprojects within
-    ``max_reproj_px`` at A's position. B is retired like a landmark left with one view.
+    ``merge_max_reproj_px`` at A's position. B is retired like a landmark left with one view.
+    Where two pieces meet they lie apart by their priors' errors, so that bound is wider than
+    ``max_reproj_px``; an observation that the optimized map does not bring within
+    ``max_reproj_px`` is dropped by the next check as any other.
     """
     obs, g = s.obs, s.graph
     votes: Dict[Tuple[int, int], int] = {}
@@ -156,7 +163,8 @@ def merge_duplicates(s: MapState, img: ImageRecord, reg: Dict[int, ImageRecord])
         X = g.point(kkey)  # noqa: N806
         moves = [(i, kp) for i, kp in obs.track(drop).items() if i not in obs.track(keep)]
         if not all(s.in_graph(s.by_idx[i]) and
-                   reprojects(s, s.by_idx[i], s.current_T(s.by_idx[i]), X, kp)
+                   reprojects(s, s.by_idx[i], s.current_T(s.by_idx[i]), X, kp,
+                              s.cfg.merge_max_reproj_px)
                    for i, kp in moves):
             continue
         remove += g.specs_of(dkey)
