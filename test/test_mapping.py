@@ -607,8 +607,8 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
     """Even and odd ground images build two overlapping pieces; bridging images merge them.
 
     Where they meet the two pieces lie a few pixels apart, each on its own priors: with a
-    merge bounded by 4 px (``max_reproj_px``, before ``merge_max_reproj_px``) 1 landmark
-    merged here and the mean error was 0.43 m; at the default 8 px 214 merge, 0.24 m.
+    merge bounded by the default 4 px (``merge_max_reproj_px``) 1 landmark merged here and
+    the mean error was 0.43 m; at 8 px 214 merge, 0.24 m.
     """
     prob = make_problem(n_ground=30, n_aerial=0, n_points=3000, seed=8)
     n = len(prob.images)
@@ -620,7 +620,7 @@ def test_duplicate_landmarks_merge_where_pieces_meet():
     prob.matches[:] = [mt for mt in prob.matches if keep(mt[0], mt[1])]
     out, err = {}, {}
     for merge in (False, True):
-        m = Mapper(MapperConfig(merge_landmarks=merge))
+        m = Mapper(MapperConfig(merge_landmarks=merge, merge_max_reproj_px=8.0))
         feed(m, prob)
         st = m.status()
         out[merge] = st

@@ -76,11 +76,12 @@ class MapperConfig:
         'registered, 2.14 instead of 2.02 m)', 0)
     min_tri_angle_deg: float = _f(1.5, 'minimum triangulation angle of a new landmark', 0.0)
     max_reproj_px: float = _f(4.0, 'landmark observations with larger error are dropped', 0.5)
-    merge_max_reproj_px: float = _f(8.0, 'two landmarks that matches show to be one merge where '
+    merge_max_reproj_px: float = _f(4.0, 'two landmarks that matches show to be one merge where '
                                          'every observation of the one reprojects this close '
                                          'at the other (where two pieces meet they lie apart by '
-                                         'their priors: at 4 px 1 merge on the test world, 214 '
-                                         'at 8)', 0.5)
+                                         'their priors: on the test world 1 merge at 4 px, 214 '
+                                         'at 8 and half the error; on the tiny world at 8 the '
+                                         'ground horizontal median 0.73 instead of 0.45 m)', 0.5)
     landmark_prior_sigma_m: float = _f(1000.0, 'sigma of a weak prior holding each new '
                                                'landmark where it was triangulated, so that one '
                                                'left with degenerate views never makes the '
