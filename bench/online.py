@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import os
 import shutil
@@ -114,7 +115,12 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='longest wait after the replay (default 60)')
     p.add_argument('--startup-timeout-s', type=float, default=180.0,
                    help='longest wait for every node to report (default 180)')
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    try:  # a bad --set stops here, not after the offline run
+        args.set_values = parse_sets(args.set)
+    except ValueError as e:
+        p.error(str(e))
+    return args
 
 
 def log(text: str) -> None:
@@ -167,17 +173,16 @@ def settings_suffix(sets: List[str]) -> str:
     """Return the folder suffix of a run with ``--set`` values ('' without)."""
     if not sets:
         return ''
-    import hashlib
     return '_set' + hashlib.sha1('\n'.join(sets).encode()).hexdigest()[:8]
 
 
 def parse_sets(sets: List[str]) -> Dict[str, Any]:
-    """Return the ``--set`` values as typed ROS parameters (YAML scalars)."""
+    """Return the ``--set`` values as typed ROS parameters (YAML scalars; ValueError)."""
     out = {}
     for item in sets:
         name, sep, value = item.partition('=')
-        if not sep or not name:
-            raise SystemExit(f'--set {item!r}: expected NAME=VALUE')
+        if not sep or not name.strip():
+            raise ValueError(f'--set {item!r}: expected NAME=VALUE')
         out[name.strip()] = yaml.safe_load(value)
     return out
 
@@ -350,13 +355,15 @@ class Monitor:
                         {k: dict(v) for k, v in s.diag.items()})
 
 
-def write_params(world: Path, run_dir: Path, features: str, sets: Sequence[str] = ()) -> Path:
+def write_params(world: Path, run_dir: Path, features: str,
+                 values: Optional[Dict[str, Any]] = None) -> Path:
     """Write ``cvdsfm demo``'s parameter file for the run, without map saving.
 
-    ``--set`` values go to every node (``/**``); a node takes those it declares.
+    ``values`` (the parsed ``--set``) go to every node (``/**``); a node takes those it
+    declares.
     """
     return graph_params(world, features, run_dir / 'params.yaml',
-                        {'/**': parse_sets(list(sets))} if sets else None)
+                        {'/**': values} if values else None)
 
 
 def wait_for_graph(launcher: Launcher, monitor: Monitor, timeout_s: float) -> None:
@@ -439,7 +446,7 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
     """Run the graph once with the replay at ``rate``; evaluate the newest poses."""
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
-    params = write_params(world, run_dir, args.features, args.set)
+    params = write_params(world, run_dir, args.features, args.set_values)
     recording = run_dir / 'poses.mcap'
     monitor.reset()
     monitor.watch_images(frames.vehicles, bool(json.loads(
