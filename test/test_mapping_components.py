@@ -418,7 +418,10 @@ def test_post_updates_after_a_global_update_only_in_small_maps(monkeypatch):
 
 
 def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
-    """Behind its input, a map past the bound leaves the extra steps to the next idle step."""
+    """Far behind its input, a map past the bound leaves the extra steps to the idle step.
+
+    A few images behind (global_update_post_updates_behind_images or fewer) it keeps them.
+    """
     from cvdsfm_ros.core.mapping.graph import Graph
     prob = make_problem(n_ground=20, n_aerial=6, n_points=2000, seed=2)
     seen, settled = _spy_global_flushes(monkeypatch), []
@@ -429,8 +432,16 @@ def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
         return graph_settle(self, n)
 
     monkeypatch.setattr(Graph, 'settle', settle_spy)
-    m = Mapper(MapperConfig(global_update_post_updates_behind_max_poses=10))
-    m.state.input_waiting = lambda: True
+    cfg = MapperConfig(global_update_post_updates_behind_max_poses=10,
+                       global_update_post_updates_behind_images=8)
+    near = Mapper(cfg)
+    near.state.input_waiting, near.state.images_waiting = (lambda: True), (lambda: 8)
+    feed(near, prob, final_steps=0)
+    assert seen and {it for _, it in seen} == {1}
+    assert near.status()['global_updates_behind_input'] == 0
+    seen.clear()
+    m = Mapper(cfg)
+    m.state.input_waiting, m.state.images_waiting = (lambda: True), (lambda: 9)
     feed(m, prob, final_steps=0)
     assert {it for n, it in seen if n <= 10} == {1}
     assert {it for n, it in seen if n > 10} == {0}

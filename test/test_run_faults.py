@@ -124,3 +124,33 @@ def test_run_stopped_keeps_results_and_resumes(world, tmp_path, sig):
     assert other.returncode == 2 and '--set mapping.seed=3 would not be taken' in other.stderr
     bad = _run('--resume', tmp_path / 'nothing')
     assert bad.returncode == 2 and 'not a run folder' in bad.stderr
+
+
+@pytest.mark.slow
+def test_behind_bench_reruns_the_mapper_behind_its_input(world, tmp_path):
+    """bench/behind.py: the run folder's front end, the mapper stepped in batches, a table.
+
+    The source folder stays as it was; the copy's run takes the --set value and its cache.
+    """
+    path, _, _ = world
+    src = tmp_path / 'run'
+    first = _run(path, '--out', src, '--features', 'sift+nn')
+    assert first.returncode == 0, first.stderr[-3000:]
+    before = (src / 'report.json').read_text()
+    out = tmp_path / 'behind'
+    res = subprocess.run([sys.executable, str(REPO / 'bench' / 'behind.py'), str(src), '--out',
+                          str(out), '--step-every', '3', '--set', 'mapping.seed=3'], cwd=REPO,
+                         env=child_env(), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (src / 'report.json').read_text() == before
+    report = json.loads((out / 'report.json').read_text())
+    assert report['run']['front_end_from_cache'] == \
+        report['run']['images'] - report['run']['failed_images'] > 0
+    assert 'mapping.seed=3' in json.dumps(report['run']['settings'])
+    table = [ln for ln in res.stdout.splitlines() if ln.startswith('| behind |')]
+    assert [ln.split(' | ')[1] for ln in table] == ['aerial', 'ground', 'all']
+    assert report['registered'] >= 0.6 * json.loads(before)['registered']
+    assert 'map pieces started: behind' in res.stdout
+    bad = subprocess.run([sys.executable, str(REPO / 'bench' / 'behind.py'), str(tmp_path)],
+                         cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and 'not a cvdsfm run folder' in bad.stderr

@@ -88,6 +88,9 @@ class MapperNode(Node):
         # what they received (self._inbox) and the step thread takes it in before each step.
         self.lock = threading.Lock()
         self._inbox: Deque[Callable[[], None]] = collections.deque()
+        # images' features among the queued inputs (callbacks add, the step thread takes)
+        self._images_queued = 0
+        self._queued_lock = threading.Lock()
         self._wake = threading.Event()
         self._status: Dict[str, Any] = {}  # the mapper's status after the newest step
         self._save_due = False
@@ -120,8 +123,10 @@ class MapperNode(Node):
             if self.cfg.load_dir:  # a map that cannot be read stops the node (ConfigError)
                 restored = self._load_map(Mapper)
             self._rotate_save_dir()
-            # behind the input, global updates leave their extra iSAM2 steps to idle time
+            # behind the input, global updates wait longer; far behind, they leave their
+            # extra iSAM2 steps to idle time
             self.mapper.state.input_waiting = self._input_waiting
+            self.mapper.state.images_waiting = self._images_waiting
             # a registered image goes out at once, before a global update that may follow
             self.mapper.on_registered = self._publish_registered
         self.create_subscription(ImageFeatures, self.cfg.features_topic, self._on_features,
@@ -181,6 +186,14 @@ class MapperNode(Node):
         """Whether inputs came while a step runs (read by the mapper in its step)."""
         return bool(self._inbox)
 
+    def _images_waiting(self) -> int:
+        """Return how many images' features wait among the queued inputs."""
+        return self._images_queued
+
+    def _count_image(self, delta: int) -> None:
+        with self._queued_lock:
+            self._images_queued += delta
+
     def _take_inputs(self) -> None:
         """Apply the queued inputs to the mapper (step thread, under the lock)."""
         while self._inbox:
@@ -224,6 +237,7 @@ class MapperNode(Node):
             self.rejects.refuse('features', f'features of {msg.image_id}', problem)
             return
         fix = self.fixes.nearest(vehicle, obs.stamp_ns, self.cfg.fix_max_age_s)
+        self._count_image(1)
         self._post(lambda: self._add_image(obs, fix, arrived_s))
 
     def _take_sensors(self, vehicle: str, fixes: Any, headings: Any) -> None:
@@ -248,6 +262,7 @@ class MapperNode(Node):
                                      None if h is None else h.sigma_rad)
 
     def _add_image(self, obs: Any, fix: Any, arrived_s: float) -> None:
+        self._count_image(-1)
         iid = obs.image_id
         if iid in self.stamps:
             self.rejects.refuse('features', f'features of {iid}',

@@ -174,8 +174,15 @@ class MapperConfig:
              'a global update brings a few percent of it, locally refined, and they cost more '
              'than the update itself (idle steps still relinearize everything)', 0)
     global_update_post_updates_behind_max_poses: int = _f(
-        50, 'the same bound while new input waits for the mapper (a live node behind its '
-            'input): larger maps leave the extra calls to the next idle step', 0)
+        50, 'the same bound while many images wait for the mapper (a live node far behind its '
+            'input, see global_update_post_updates_behind_images): larger maps leave the '
+            'extra calls to the next idle step', 0)
+    global_update_post_updates_behind_images: int = _f(
+        8, 'the extra calls are left out (past global_update_post_updates_behind_max_poses) '
+           'only while more images than this wait for the mapper. Run 4 images behind its '
+           'input (bench/behind.py) the default world placed 1.18 m off (aligned mean) when '
+           'they were left out there, 0.72 m with them (offline 0.71), for 1.35x the mapper '
+           'time; far behind, the time goes to the waiting images first', 0)
     settle_updates: int = _f(2, 'iSAM2 update() calls of an idle step that relinearizes the '
                                 'held variables (each relinearizes every variable past the '
                                 'iSAM2 thresholds: in a large map the costliest update there '

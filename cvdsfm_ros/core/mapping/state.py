@@ -145,6 +145,10 @@ def _never() -> bool:
     return False
 
 
+def _no_images() -> int:
+    return 0
+
+
 class MapState:
     """Everything the components of the mapper read and change."""
 
@@ -184,9 +188,11 @@ class MapState:
         self.prior_only_kept: 'OrderedDict[int, None]' = OrderedDict()
         self.merge_after_flush: List[int] = []  # images registered since the last flush
         self.steps = 0
-        # whether new input waits for the mapper (a live node's queue; offline: never): while
-        # it does, a global update leaves out its extra iSAM2 steps (see updates.flush)
+        # whether new input waits for the mapper (a live node's queue; offline: never), and
+        # how many images' features among it: while input waits, a global update waits longer,
+        # and while many images wait it leaves out its extra iSAM2 steps (see updates)
         self.input_waiting: Callable[[], bool] = _never
+        self.images_waiting: Callable[[], int] = _no_images
         self.num_post_updates_left_out = 0
         # (reproj_state() when computed, mean reprojection error px)
         self.reproj_cache: Optional[Tuple[tuple, float]] = None

@@ -14,10 +14,14 @@ update carries one or two images, they matter (without them the ``small`` world'
 median rose from 1.1 to 5.5 deg).
 
 They are also left out in maps of more than ``global_update_post_updates_behind_max_poses``
-poses while new input waits for the mapper (``MapState.input_waiting``, set by the live mapper
-node; offline nothing ever waits): a live graph that falls behind spends its time on the new
-images, and the next idle step (no input for a while) relinearizes every variable as iSAM2
-would (:meth:`Graph.settle`). In the ``default`` world (first 120 images) the extra steps were
+poses while more than ``global_update_post_updates_behind_images`` images wait for the mapper
+(``MapState.images_waiting``, set by the live mapper node; offline nothing ever waits): a live
+graph far behind spends its time on the new images, and the next idle step (no input for a
+while) relinearizes every variable as iSAM2 would (:meth:`Graph.settle`). A few images behind
+(a step's worth), the extra steps still run: without them a ground chain registers against
+landmarks one Gauss-Newton step from where they converge, and starts new map pieces (default
+world, 4 images behind, ``bench/behind.py``: 15 pieces instead of 11, aligned mean 1.18
+instead of 0.72 m). In the ``default`` world (first 120 images) the extra steps were
 60% of the global updates' time (one cost 1.2x the update before it, median; 0.4-2.3x). Each
 relinearizes thousands of variables, as a relinearized pose takes in the landmarks it sees; in
 a native profile 37% of iSAM2's time was GTSAM's ``BayesTree::removePath``, whose list of
@@ -60,7 +64,8 @@ def flush(s: MapState) -> bool:
     if n_poses > s.cfg.global_update_post_updates_max_poses:
         post = 0
     behind = bool(post) and n_poses > s.cfg.global_update_post_updates_behind_max_poses and \
-        s.input_waiting()
+        s.input_waiting() and \
+        s.images_waiting() > s.cfg.global_update_post_updates_behind_images
     flushed = s.graph.flush(0 if behind else post)
     if flushed and behind:  # the next idle step relinearizes everything (Graph.settle)
         s.graph.held = True
