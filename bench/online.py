@@ -12,7 +12,8 @@ For each preset (``--presets``, default ``tiny small``) a synthetic world is ren
    image of the replay is processed; cross_view_prior keeps its default queue), the world's bag
    is replayed with ``cvdsfm play --rate R``, and the graph gets until no CameraPose came for
    ``--quiet-s`` (8 s) while the feature_matcher has nothing queued, the mapper has taken in
-   every image it processed and has none waiting (at most ``--settle-s``, 60 s) before it is
+   every image it processed, has none waiting and says its map is settled (MapperStatus
+   ``settled``: its idle relinearization done; at most ``--settle-s``, 120 s) before it is
    stopped. Meanwhile
    ``cvdsfm record`` records /localization/camera_poses to MCAP; the newest CameraPose per
    image of that recording is written to ``poses_final.csv`` and scored by the project's
@@ -111,8 +112,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
                    help='run cvdsfm run again even when its report.json is there')
     p.add_argument('--quiet-s', type=float, default=8.0,
                    help='after the replay, stop once no CameraPose came for this long (8)')
-    p.add_argument('--settle-s', type=float, default=60.0,
-                   help='longest wait after the replay (default 60)')
+    p.add_argument('--settle-s', type=float, default=120.0,
+                   help='longest wait after the replay (default 120: on default the '
+                        "mapper's idle relinearization took 15-41 s)")
     p.add_argument('--startup-timeout-s', type=float, default=180.0,
                    help='longest wait for every node to report (default 180)')
     args = p.parse_args(argv)
@@ -335,7 +337,7 @@ class Monitor:
 
     def _on_mapper(self, msg: Any) -> None:
         keys = ('images_received', 'images_registered', 'images_prior_only', 'images_waiting',
-                'errors')
+                'errors', 'settled')
         with self.lock:
             self.seen.mapper = {k: int(getattr(msg, k)) for k in keys if hasattr(msg, k)}
 
@@ -488,7 +490,8 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
         elif player.returncode != 0:
             raise RuntimeError(f'the replay failed with status {player.returncode}; see '
                                f'{run_dir / "player.log"}')
-        log(f'{label}: replay done; settling until no CameraPose for {args.quiet_s:g} s (at '
+        log(f'{label}: replay done; settling until the map is settled and no CameraPose came '
+            f'for {args.quiet_s:g} s (at '
             f'most {args.settle_s:g} s)')
         t_end = time.monotonic()
         next_line = t_end + 5.0
@@ -501,7 +504,8 @@ def online(label: str, world: Path, frames: Frames, run_dir: Path, rate: float,
             busy = fm.get('queue_depth', 0) > 0 or \
                 fm.get('frames_processed', 0) < fm.get('frames_received', 0) or \
                 snap.mapper.get('images_received', 0) < fm.get('frames_processed', 0) or \
-                snap.mapper.get('images_waiting', 0) > 0
+                snap.mapper.get('images_waiting', 0) > 0 or \
+                not snap.mapper.get('settled', 1)
             if now - last >= args.quiet_s and not busy:
                 settled = f'quiet for {args.quiet_s:g} s after {now - t_end:.0f} s'
                 break

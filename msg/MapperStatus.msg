@@ -16,6 +16,10 @@ uint32 landmarks
 float64 mean_reprojection_error_px
 # Wall time of the last optimizer update, seconds.
 float64 last_update_s
+# True when the map is final for its input: nothing deferred for iSAM2, no variable held
+# for the idle relinearization, no input queued (a step without new input changes nothing;
+# e.g. after a bag's end, the poses then published are the last ones).
+bool settled
 # Seconds from an image's features reaching the mapper to its first published pose, median and
 # 95th percentile over the newest 500 posed images (NaN before the first). /diagnostics also
 # gives them counted from the image stamps.

@@ -391,6 +391,8 @@ def test_mapper_killed_mid_replay_continues_from_its_save(tiny_world, tmp_path):
                                for s in got['status']),
                    90, 'new images registered after the restart')
         assert max(s.images_received for s in got['status']) <= 20  # no image twice
+        # the replay over, the map settles (idle relinearization done, nothing queued)
+        spin_until(lambda: got['status'] and got['status'][-1].settled, 60, 'a settled map')
         # the nav topic does not repeat the loaded images: it goes on after the newest of them
         newest = max(int(i.split('/')[1]) for i in saved if i.startswith('ground0/'))
         assert all(m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec > newest

@@ -450,8 +450,10 @@ def test_post_updates_wait_for_idle_time_while_input_waits(monkeypatch):
     assert left_out == sum(1 for n, _ in seen if n > 10) > 0
     m.state.input_waiting = lambda: False
     settled.clear()
+    assert not m.status()['settled']  # held variables: an idle step has work
     m.step()  # idle: the held variables are relinearized
     assert settled and settled[0] and not m.graph.held
+    assert m.status()['settled']
     offline = Mapper(MapperConfig(global_update_post_updates_behind_max_poses=10))
     seen.clear()
     feed(offline, prob)  # nothing ever waits offline: every global update has its extra step

@@ -402,6 +402,8 @@ class MapperNode(Node):
         except Exception as e:  # noqa: BLE001 - the node never dies on data
             st = {'state': 'degraded', 'message': f'status unavailable: {e}'}
         st['gps_fallbacks_waiting'] = len(self.gps_fallback)
+        # final for its input: nothing for an idle step to do, no input or fallback waiting
+        st['settled'] = bool(st.get('settled')) and not self._inbox and not self.gps_fallback
         self._status = st
 
     def _step(self) -> None:
@@ -671,6 +673,7 @@ class MapperNode(Node):
             s.landmarks = int(st.get('landmarks', 0))
             s.mean_reprojection_error_px = float(st.get('mean_reprojection_px', float('nan')))
             s.last_update_s = float(st.get('last_update_s', 0.0))
+            s.settled = bool(st.get('settled', False))
             s.state = str(st.get('state', 'mapping'))
             s.message = str(st.get('message', ''))
             s.errors = int(st.get('errors', 0)) + self.errors.total

@@ -472,7 +472,8 @@ class Mapper:
                 'gtsam_failures': s.graph.num_failures, 'pieces': s.num_pieces,
                 'merged_landmarks': s.num_merged, 'global_updates': s.graph.num_flushes,
                 'global_updates_behind_input': s.num_post_updates_left_out,
-                'deferred_images': n_deferred, 'errors': self.num_errors,
+                'deferred_images': n_deferred, 'settled': not self.has_idle_work(),
+                'errors': self.num_errors,
                 'last_error': self.last_error, 'message': message,
                 'phase_totals_s': dict(self.phase_totals_s)}
 
