@@ -349,3 +349,27 @@ def test_every_node_stops_cleanly_on_a_signal(world, tmp_path, sig):
             if p.poll() is None:
                 p.kill()
                 p.communicate()
+
+
+def test_a_timer_callback_that_raises_is_counted_not_raised():
+    """A status timer that raises (e.g. interfaces older than the code) cannot end the node.
+
+    Seen once: a mapper whose MapperStatus lacked a field died in its status timer.
+    """
+    from types import SimpleNamespace
+
+    from cvdsfm_ros.nodes.inputs import ErrorLog
+    logged = []
+    errors = ErrorLog(SimpleNamespace(error=logged.append))
+    calls = []
+
+    def publish_status():
+        calls.append(1)
+        raise AttributeError("'MapperStatus' object has no attribute 'settled'")
+
+    tick = errors.guarded(publish_status, 'publishing the status')
+    tick()
+    tick()
+    assert calls == [1, 1] and errors.total == 2
+    assert errors.last.startswith('publishing the status: AttributeError')
+    assert len(logged) == 1 and 'Traceback' in logged[0]  # the traceback once per kind

@@ -120,7 +120,8 @@ class FeatureMatcher(Node):
         self.worker = BoundedWorker(self._process, self.cfg.queue_size, self.cfg.drop_policy,
                                     on_error=self._on_error)
         self._subscribe()
-        self.create_timer(self.cfg.status_period_s, self._publish_status)
+        self.create_timer(self.cfg.status_period_s,
+                          self.errors.guarded(self._publish_status, 'publishing the status'))
         self.diagnostics = Diagnostics(self, self.cfg.status_period_s, self._health)
         self.get_logger().info(f'ready: preset {self.cfg.preset}, vehicles '
                                f'{", ".join(self.vehicles.names)}')

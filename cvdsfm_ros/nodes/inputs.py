@@ -208,6 +208,18 @@ class ErrorLog:
         elif n % self.log_every == 0:
             self.logger.error(f'{context} failed again ({n} times): {error}')
 
+    def guarded(self, fn: Callable[[], None], context: str) -> Callable[[], None]:
+        """Return ``fn`` for a timer: an exception it raises is recorded, not raised.
+
+        An exception out of a timer callback ends rclpy's spin, and with it the node.
+        """
+        def call() -> None:
+            try:
+                fn()
+            except Exception as e:  # noqa: BLE001 - a timer must never take the node down
+                self.record(e, context)
+        return call
+
     @property
     def total(self) -> int:
         """Return the number of errors of every kind."""

@@ -155,7 +155,7 @@ class MapperNode(Node):
         self._stop_steps = threading.Event()
         self._step_thread = threading.Thread(target=self._step_loop, name='mapper_steps',
                                              daemon=True)
-        self.create_timer(1.0, self._publish_status)
+        self.create_timer(1.0, self.errors.guarded(self._publish_status, 'publishing the status'))
         self.diagnostics = Diagnostics(self, 1.0, self._health)
         self.gps_fallback.update(restored.get('gps_fallback', {}))
         self.have_prior.update(restored.get('have_prior', ()))
@@ -168,7 +168,8 @@ class MapperNode(Node):
         if self.cfg.load_dir and self.mapper is not None:
             self._republish_deadline = time.monotonic() + self.cfg.republish_wait_s
             self._first_matched = None  # when the first CameraPose subscriber matched
-            self._republish_timer = self.create_timer(0.2, self._republish_loaded)
+            self._republish_timer = self.create_timer(
+                0.2, self.errors.guarded(self._republish_loaded, 'republishing the loaded map'))
         if self.cfg.save_period_s > 0 and self.cfg.save_dir:
             self.create_timer(self.cfg.save_period_s, self._request_save)
         self._refresh_status()
