@@ -39,6 +39,31 @@ def run():
     return prob, m
 
 
+def test_an_update_re_eliminating_most_landmarks_is_a_batch_rebuild(run):
+    """Past rebuild_above_landmarks iSAM2 is rebuilt instead of updated; the map agrees."""
+    prob, m = run  # 2000 points: under twice the default bound, never a batch
+    assert m.graph.num_batch_updates == 0
+    batch = Mapper(MapperConfig(rebuild_above_landmarks=100))
+    feed(batch, prob)
+    g = batch.graph
+    assert g.num_batch_updates > 0 and g.num_rebuilds >= g.num_batch_updates
+    keys = {int(k) for k in g.theta_view.keys()}
+    n = sum(1 for k in keys if ga.landmark_key_mask(np.array([k], np.uint64))[0])
+    g.rebuild_above_landmarks = n // 2 - 1  # every landmark re-eliminated: n / 2 > the bound
+    assert g._batch_cheaper(keys)
+    assert not g._batch_cheaper(set())  # a converged map: hardly any past the thresholds
+    g.rebuild_above_landmarks = n // 2 + 1
+    assert not g._batch_cheaper(keys)
+    # the same map: every image registered, positions as good as the incremental ones
+    base, err = position_errors(m, prob), position_errors(batch, prob)
+    assert set(err) == set(base)
+    assert np.median(list(err.values())) <= 1.2 * np.median(list(base.values())) + 0.05
+    factors = {(f.data['lm'], f.data['img'], f.data['kp']) for f in g.specs.values()
+               if f.kind == 'proj'}
+    stored = {(lm, i, kp) for lm, t in batch.state.obs.tracks_of.items() for i, kp in t.items()}
+    assert factors == stored
+
+
 # ---------------------------------------------------------------- observation store
 def test_observation_store_keeps_its_two_indexes_in_step():
     """Observing, unobserving, retiring change both indexes; violations() finds a break."""

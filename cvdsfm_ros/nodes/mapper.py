@@ -689,8 +689,8 @@ class MapperNode(Node):
         st = self._status  # as of the newest step: never waits for one
         values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'localized',
                                          'waiting', 'landmarks', 'pieces', 'global_updates',
-                                         'global_updates_behind_input', 'state',
-                                         'gps_fallbacks_waiting')}
+                                         'global_updates_behind_input', 'batch_updates',
+                                         'state', 'gps_fallbacks_waiting')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
                       inputs_queued=len(self._inbox), nav_late=self.nav_gate.late,
                       nav_covariance_inflated=self.nav_inflated,

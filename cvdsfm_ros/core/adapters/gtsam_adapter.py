@@ -44,6 +44,11 @@ def pose_key_mask(keys: np.ndarray) -> np.ndarray:
     return (np.asarray(keys, dtype=np.uint64) >> np.uint64(56)) == np.uint64(_POSE_CHR)
 
 
+def landmark_key_mask(keys: np.ndarray) -> np.ndarray:
+    """Whether each key of a uint64 array is a landmark (symbol 'l'; a boolean array)."""
+    return (np.asarray(keys, dtype=np.uint64) >> np.uint64(56)) == np.uint64(_LANDMARK_CHR)
+
+
 def key_groups(groups: Dict[int, int]):
     """Build a KeyGroupMap for ISAM2.update's constrainedKeys (low groups go first)."""
     m = gtsam.KeyGroupMap()

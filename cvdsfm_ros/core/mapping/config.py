@@ -145,6 +145,12 @@ class MapperConfig:
     landmarks_before_poses: bool = _f(True, 'iSAM2 ordering: landmarks eliminated before poses '
                                             '(Schur order; smaller root, cheaper marginals '
                                             'once loops close)', read_only=True)
+    rebuild_above_landmarks: int = _f(3000, 'an iSAM2 update that would re-eliminate m of the '
+                                            'map\'s n landmarks is made as a batch rebuild at '
+                                            'the current estimate when m (1 - m / 2n) exceeds '
+                                            'this (GTSAM detaches re-eliminated cliques in '
+                                            'about m (n - m / 2) steps, a rebuild costs about '
+                                            'n; 0 = never)', 0, read_only=True)
     extra_updates: int = _f(0, 'extra iSAM2 update() calls per step', 0)
     post_updates: int = _f(1, 'extra iSAM2 update() calls after each factor addition', 0,
                            read_only=True)

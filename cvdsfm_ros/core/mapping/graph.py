@@ -23,6 +23,16 @@ new variables; :meth:`Graph.refine_local` optimizes the new variables with every
 (a bounded problem, which also gives their covariance relative to the map) and
 :meth:`Graph.flush` hands all recorded changes to iSAM2 in one update, whose cost is shared by
 the images it carries.
+
+Batch updates: GTSAM's Bayes tree detaches each clique an update re-eliminates with a scan of
+the cliques orphaned so far (a list), and in an SfM tree, landmarks eliminated first, every
+landmark's clique hangs under the cameras' clique: once that is detached, all n landmark
+cliques are orphans. An update that re-eliminates m of them (those its factors touch and those
+past the relinearization thresholds) costs about m (n - m / 2) list steps, 1.5-16 s (memory
+order) for all 35,000 landmarks of a 190-camera map whose batch rebuild takes 2.4 s. With
+``rebuild_above_landmarks`` > 0, an update for which m (1 - m / 2n) exceeds it is made as a
+rebuild at the current estimate instead (every variable relinearized there: one Gauss-Newton
+step, as the update with all variables relinearized).
 """
 
 from __future__ import annotations
@@ -46,7 +56,8 @@ class Graph:
                  relinearize_skip: int, max_rebuilds: int = 3, post_updates: int = 1,
                  landmark_threshold: Optional[float] = None, far_factor: float = 0.0,
                  far_translation_m: float = 1.0,
-                 translation_threshold: Optional[float] = None) -> None:
+                 translation_threshold: Optional[float] = None,
+                 rebuild_above_landmarks: int = 0) -> None:
         """Create an empty graph; ``post_updates`` extra iSAM2 steps follow each addition.
 
         ``far_factor`` > 0 turns on local relinearization (see the module docstring): a held
@@ -55,6 +66,7 @@ class Graph:
         (a shift shared by a camera and its points leaves the linearization exact).
         ``translation_threshold`` (default: ``relinearize_threshold``) is the iSAM2 threshold of
         pose translations, for the same reason looser than that of rotations.
+        ``rebuild_above_landmarks`` > 0 turns on batch updates (see the module docstring).
         """
         self.builder = builder
         self._relin = (relinearize_threshold, relinearize_skip, landmark_threshold,
@@ -73,6 +85,8 @@ class Graph:
         self.max_rebuilds = max_rebuilds
         self.num_failures = 0
         self.num_rebuilds = 0
+        self.rebuild_above_landmarks = rebuild_above_landmarks
+        self.num_batch_updates = 0  # updates made as rebuilds (counted in num_rebuilds too)
         self.post_updates = post_updates
         self.pose_last = False
         self._pose_keys: Set[int] = set()
@@ -254,6 +268,11 @@ class Graph:
             del self._deferred_keys[k]
         vals = {k: ga.value_of(self.estimate, k) for k in self._deferred_keys}
         local = used | self._remove_keys
+        if self._batch_cheaper(local):
+            self._batch_update()
+            if ids:
+                self.iterate(iterations, local)
+            return True
         try:
             self.version += 1
             res = self.isam.update(ga.graph(self.builder.build(self.specs[i]) for i in ids),
@@ -363,6 +382,9 @@ class Graph:
         if n <= 0:
             return
         for _ in range(n):
+            if self._batch_cheaper(local):
+                self._batch_update()
+                continue
             self.version += 1
             try:
                 if local is None:
@@ -376,6 +398,40 @@ class Graph:
                 self.rebuild()
                 return
         self._set_estimate()
+
+    def _batch_cheaper(self, local: Optional[Set[int]]) -> bool:
+        """Whether iSAM2's next update costs more than a rebuild (see the module docstring).
+
+        ``local``: the keys of the factors the update adds or removes, whose landmarks it
+        re-eliminates; None for an update without local relinearization (each variable at the
+        iSAM2 thresholds), else the others only once past the far thresholds.
+        """
+        limit = self.rebuild_above_landmarks
+        if limit <= 0 or self.estimate.size() == 0:
+            return False
+        keys = np.array([int(k) for k in self.theta_view.keys()], dtype=np.uint64)
+        lms = keys[ga.landmark_key_mask(keys)]
+        n = int(lms.size)
+        if n < 2 * limit:  # m (1 - m / 2n) is at most n / 2
+            return False
+        try:
+            delta = np.abs(np.asarray(self.isam.getDelta().vector([int(k) for k in lms])))
+        except ga.GTSAM_ERRORS:
+            return False
+        threshold = self._relin[2] if self._relin[2] is not None else self._relin[0]
+        if local is not None and self._far is not None:
+            threshold = max(threshold, float(self._far[1][0]))
+        marked = np.any(delta.reshape(-1, 3) > threshold, axis=1)
+        if local:
+            marked |= np.isin(lms, np.fromiter(local, dtype=np.uint64, count=len(local)))
+        m = int(np.count_nonzero(marked))
+        return m * (1.0 - 0.5 * m / n) > limit
+
+    def _batch_update(self) -> None:
+        """Make the update as a rebuild at the estimate (deferred changes included)."""
+        self.num_batch_updates += 1
+        LOG.debug('iSAM2 update made as a batch rebuild (%d so far)', self.num_batch_updates)
+        self.rebuild()
 
     def _set_estimate(self) -> None:
         """Take the iSAM2 estimate, with the deferred variables at their recorded values."""

@@ -472,6 +472,7 @@ class Mapper:
                 'gtsam_failures': s.graph.num_failures, 'pieces': s.num_pieces,
                 'merged_landmarks': s.num_merged, 'global_updates': s.graph.num_flushes,
                 'global_updates_behind_input': s.num_post_updates_left_out,
+                'batch_updates': s.graph.num_batch_updates,
                 'deferred_images': n_deferred, 'settled': not self.has_idle_work(),
                 'errors': self.num_errors,
                 'last_error': self.last_error, 'message': message,

@@ -163,7 +163,8 @@ class MapState:
                            c.max_rebuilds_per_step, c.post_updates,
                            c.landmark_relinearize_threshold_m or None,
                            c.far_relinearize_factor, c.far_relinearize_translation_m,
-                           c.relinearize_translation_m or None)
+                           c.relinearize_translation_m or None,
+                           c.rebuild_above_landmarks)
         self.graph.pose_last = c.landmarks_before_poses
         self.graph.defer = c.global_update_fraction > 0
         self.geo = c.use_prior_factors  # the map in the geo frame (else aligned by Sim(3))
