@@ -62,6 +62,16 @@ def test_an_update_re_eliminating_most_landmarks_is_a_batch_rebuild(run):
                if f.kind == 'proj'}
     stored = {(lm, i, kp) for lm, t in batch.state.obs.tracks_of.items() for i, kp in t.items()}
     assert factors == stored
+    # cached marginals outlive a batch update (it stands for an update), not another rebuild
+    covs, key = batch.state.covs, next(iter(batch.state.registered())).key
+    covs.mark_stale(g)
+    covs.cache[key] = np.eye(6)
+    g._batch_update()
+    covs.mark_stale(g)
+    assert key in covs.cache
+    g.rebuild()
+    covs.mark_stale(g)
+    assert key not in covs.cache
 
 
 # ---------------------------------------------------------------- observation store

@@ -210,7 +210,8 @@ class MapperConfig:
                                               read_only=True)
     joint_marginals_growth: float = _f(0.25, 'that pass runs again once the poses in iSAM2 grew '
                                              'by this fraction since the last one (or after a '
-                                             'rebuild); between passes a pose keeps its last '
+                                             'rebuild, not a batch update); between passes a '
+                                             'pose keeps its last '
                                              'marginal, or the covariance it had before joining '
                                              'iSAM2 (both err on the large side; 0 = a pass '
                                              'after every iSAM2 change)', 0.0, read_only=True)

@@ -3,14 +3,15 @@
 A marginal is asked for whenever a pose is published, and iSAM2 gives them one by one at a
 cost that grows with the map; so they are cached per pose key and recomputed a few per step:
 first the stale ones (touched by factors since), then the oldest; an idle step (which
-relinearized everything held) marks them all stale. A rebuild drops them all.
+relinearized everything held) marks them all stale. A rebuild drops them all, except one
+that stands for an update (:attr:`Graph.num_restarts`).
 
 In a map of up to ``dense_max_poses`` poses in iSAM2, one pass computes every pose's marginal
 at once (:func:`ga.pose_marginals` at iSAM2's linearization point: the numbers iSAM2 gives);
 asking iSAM2 pose by pose costs more and more as the map grows (at 500 images tens of ms a
 pose, most poses sharing the root clique). The pass itself is cubic in the poses (a dense
 (6 n)^2 inverse, seconds at 1000 poses), so it runs at the first marginal asked for after
-iSAM2 changed only while the map is small (``dense_every_update_max_poses``), after a
+iSAM2 changed only while the map is small (``dense_every_update_max_poses``), after such a
 rebuild, or once the poses in iSAM2 grew by ``dense_growth`` since the last pass. Between
 passes a pose keeps the marginal of the last one, and a pose that joined iSAM2 since keeps
 the covariance it was published with while deferred (given the map, plus the map's own
@@ -91,7 +92,7 @@ class CovarianceCache:
                 self.num_dense_passes += 1
             elif self._dense[1] is not None:  # too many poses, or it failed: the last one stays
                 values = self._dense[1]
-            self._dense = ((g.version, g.num_rebuilds, len(poses)), values)
+            self._dense = ((g.version, g.num_restarts, len(poses)), values)
         if self._dense[1] is not None and key in self._dense[1]:
             return self._dense[1][key]
         return self.carried.get(key)
@@ -100,7 +101,7 @@ class CovarianceCache:
         (version, rebuilds, n_last), values = self._dense
         if version == g.version or self._not_due == g.version:
             return False
-        if values is None or rebuilds != g.num_rebuilds:
+        if values is None or rebuilds != g.num_restarts:
             return True
         n = g.num_isam_poses()
         due = n <= self.dense_every_update_max_poses or n >= (1 + self.dense_growth) * n_last
@@ -122,8 +123,8 @@ class CovarianceCache:
 
     def mark_stale(self, g: 'Graph') -> None:
         """Mark the marginals of poses that factors touched as stale (drop all on a rebuild)."""
-        if g.num_rebuilds != self._rebuilds_seen:
-            self._rebuilds_seen = g.num_rebuilds
+        if g.num_restarts != self._rebuilds_seen:
+            self._rebuilds_seen = g.num_restarts
             self.cache.clear()
             self.stale.clear()
             self._refs.clear()

@@ -141,6 +141,15 @@ class Graph:
         """Return the number of pose variables waiting for the next :meth:`flush`."""
         return sum(1 for k in self._deferred_keys if ga.is_pose_key(k))
 
+    @property
+    def num_restarts(self) -> int:
+        """Return the rebuilds that were not batch updates (faults, batch refinements, loads).
+
+        A batch update changes the marginals as the update it stands for would; after another
+        rebuild cached marginals are dropped.
+        """
+        return self.num_rebuilds - self.num_batch_updates
+
     def num_isam_poses(self) -> int:
         """Return the number of pose variables in iSAM2 (not the deferred ones)."""
         if self._isam_poses[0] != self.version:
