@@ -23,9 +23,10 @@ landmarks one Gauss-Newton step from where they converge, and starts new map pie
 world, 4 images behind, ``bench/behind.py``: 15 pieces instead of 11, aligned mean 1.18
 instead of 0.72 m). In the ``default`` world (first 120 images) the extra steps were
 60% of the global updates' time (one cost 1.2x the update before it, median; 0.4-2.3x). Each
-relinearizes thousands of variables, as a relinearized pose takes in the landmarks it sees; in
-a native profile 37% of iSAM2's time was GTSAM's ``BayesTree::removePath``, whose list of
-orphaned cliques holds every landmark under the root.
+relinearizes thousands of variables, as a relinearized pose takes in the landmarks it sees,
+and GTSAM detaches each of their cliques with a scan of a list of all the others: an update
+that re-eliminates enough of them is made as a batch rebuild (:mod:`.graph`, "Batch
+updates").
 """
 
 from __future__ import annotations
