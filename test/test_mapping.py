@@ -575,29 +575,43 @@ def test_disconnected_streams_grow_separate_pieces_in_the_geo_frame():
 
 @pytest.mark.slow
 def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
-    """A prior 15 m off with a 1 m sigma: PnP with many inliers and the GPS overrule it.
+    """A prior 15 m off (1 m sigma): a strong PnP pose with the GPS overrules it.
 
-    Without GPS (or with the rule off) the registration is rejected as before; PnP alone must
-    not overrule priors, or a map that is itself off would shed its anchors.
+    So does one whose GPS is 15 m off as well (multipath) where that fix stands out of its
+    neighbours' fixes: both are left out, the fix kept for its height. Without GPS, or with
+    the rules off, the registration is rejected: PnP alone must not overrule priors, or a
+    map that is itself off would shed its anchors.
     """
     prob = make_problem(n_ground=20, n_aerial=6, n_points=4000, seed=7)
     k = 12
+    rng = np.random.default_rng(3)
+    for i, q in prob.priors.items():  # every image has a fix good to 1.5 m
+        q.gps_enu_m = prob.T_gt[i][:3, 3] + rng.normal(0.0, 0.5, 3)
+        q.gps_sigma_m = np.full(3, 1.5)
     p = prob.priors[k]
     p.x_m += 15.0
-    gps = prob.T_gt[k][:3, 3] + np.array([0.5, -0.3, 0.2])
-    for trust, with_gps, want_registered in ((100, True, True), (0, True, False),
-                                             (100, False, False)):
-        p.gps_enu_m = gps if with_gps else None
-        p.gps_sigma_m = np.full(3, 1.5) if with_gps else None
-        m = Mapper(MapperConfig(trust_pnp_inliers=trust))
+    good_gps = p.gps_enu_m.copy()
+    bad_gps = good_gps + np.array([15.0, 0.0, 0.0])
+    for trust, neighbors, gps, want_registered in ((100, 3, good_gps, True),
+                                                   (0, 3, good_gps, False),
+                                                   (100, 3, None, False),
+                                                   (100, 3, bad_gps, True),
+                                                   (100, 0, bad_gps, False)):
+        p.gps_enu_m = gps
+        p.gps_sigma_m = None if gps is None else np.full(3, 1.5)
+        m = Mapper(MapperConfig(trust_pnp_inliers=trust, trust_map_neighbors=neighbors))
         feed(m, prob)
         r = m.poses(with_covariance=False)[k]
-        assert (r.mode == 'registered') == want_registered, (trust, r.mode)
+        case = (trust, neighbors, None if gps is None else gps[0])
+        assert (r.mode == 'registered') == want_registered, (case, r.mode)
         if want_registered:
-            assert m.images[k].prior_outlier
-            assert np.linalg.norm(r.T_map_cam[:2, 3] - prob.T_gt[k][:2, 3]) < 1.0
-            m.save(tmp_path / 'map')  # the flag persists: the prior stays out after a load
-            assert Mapper.load(tmp_path / 'map').images[k].prior_outlier
+            img = m.images[k]
+            flags = (True, gps is bad_gps)
+            assert (img.prior_outlier, img.gps_outlier) == flags, case
+            assert np.linalg.norm(r.T_map_cam[:2, 3] - prob.T_gt[k][:2, 3]) < 1.0, case
+            m.save(tmp_path / 'map')  # the flags persist: the prior stays out after a load
+            loaded = Mapper.load(tmp_path / 'map').images[k]
+            assert (loaded.prior_outlier, loaded.gps_outlier) == flags
         else:
             assert m.status()['rejected'] >= 1
 

@@ -230,8 +230,8 @@ def test_a_mapper_behind_its_input_waits_longer_for_a_global_update():
 
 
 # ---------------------------------------------------------------- prior gate
-def _gate_state():
-    s = MapState(MapperConfig(trust_pnp_inliers=40))
+def _gate_state(**config):
+    s = MapState(MapperConfig(**{'trust_pnp_inliers': 40, **config}))
     o = ImageObservation('a', 'car0', GROUND, 1, None, 640, 480, np.zeros((0, 2)))
     img = ImageRecord(0, o, s.cameras.for_image(o))
     img.prior = PriorObservation('a', 10.0, 5.0, 0.3, np.diag([1.0, 1.0, np.radians(3) ** 2]),
@@ -263,6 +263,55 @@ def test_prior_gate_accepts_rejects_and_lets_pnp_with_gps_overrule():
     img.prior_outlier = False
     very_far = _pose(30.0, 5.0, 0.3)  # outside the GPS gate too: rejected however strong
     assert not registration.prior_agrees(s, img, very_far, 400, res) and s.num_rejected == 2
+
+
+def test_a_strong_pnp_pose_overrules_a_fix_that_stands_out_of_its_neighbours_fixes():
+    """A strong PnP pose 20 m off its prior and its GPS fix, which its neighbours' fixes place.
+
+    Where the difference of the image's fix and each neighbour's fix disagrees with that of
+    their map poses (a multipath fix), both the prior and the fix are left out, the fix kept
+    for the height. A map off as a whole keeps the differences, and the pose is rejected; so
+    it is with too few neighbours with a fix, too few inliers or the rule off.
+    """
+    s, img = _gate_state(trust_map_neighbors=2)
+    poses = {}
+    s.by_idx = [img]
+    for idx, x in ((1, 26.0), (2, 28.0), (3, 32.0)):  # the image lies at x = 30 in the map
+        o = ImageObservation(f'n{idx}', 'car0', GROUND, idx + 1, None, 640, 480,
+                             np.zeros((0, 2)))
+        nb = ImageRecord(idx, o, s.cameras.for_image(o), state=REGISTERED)
+        nb.prior = PriorObservation(o.image_id, x, 5.0, 0.3,
+                                    np.diag([9.0, 9.0, np.radians(3) ** 2]),
+                                    gps_enu_m=np.array([x + 0.5, 5.0, 1.6]),
+                                    gps_sigma_m=np.array([3.0, 3.0, 5.0]))
+        s.by_idx.append(nb)
+        poses[nb.key] = _pose(x + 1.0, 5.0, 0.3)
+    s.graph = SimpleNamespace(has=lambda k: k in poses, pose=lambda k: poses[k])
+    s.tracks.neighbors = {0: {1: 80, 2: 60, 3: 10}}
+    far = _pose(30.0, 5.0, 0.3)  # its fix and prior say x = 10
+    assert not registration.gps_agrees(s, img.prior, far)
+
+    def verdict(pose=far, inliers=400):
+        img.prior_outlier = img.gps_outlier = False
+        return registration.prior_agrees(s, img, pose, inliers, StepResult())
+
+    assert verdict() and img.prior_outlier and img.gps_outlier
+    sig = {f.kind: f for f in pf.prior_specs(s, img, img.key, [])}['trans_prior'].data['sigmas']
+    assert sig[0] == sig[1] == pytest.approx(np.sqrt(pf.GPS_XY_FREE_VAR_M2)) and sig[2] == 5.0
+    assert not verdict(inliers=39)
+    for nb in s.by_idx[1:]:  # the map off as a whole: every pose 20 m east of its fix
+        nb.prior.gps_enu_m = nb.prior.gps_enu_m - [20.0, 0.0, 0.0]
+    assert not verdict() and not img.prior_outlier
+    for nb in s.by_idx[1:]:
+        nb.prior.gps_enu_m = nb.prior.gps_enu_m + [20.0, 0.0, 0.0]
+    s.by_idx[2].prior.gps_enu_m = None  # one neighbour without a fix: the next one counts
+    assert verdict()
+    del poses[s.by_idx[3].key]
+    assert not verdict()  # one neighbour with a fix of the two wanted
+    s.by_idx[2].prior.gps_enu_m = np.array([28.5, 5.0, 1.6])
+    assert verdict()
+    s.cfg = dataclasses.replace(s.cfg, trust_map_neighbors=0)
+    assert not verdict()
 
 
 def test_prior_factors_weigh_by_matches_and_skip_an_overruled_prior():

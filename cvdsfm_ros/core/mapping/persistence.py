@@ -102,7 +102,8 @@ def _image_json(img: ImageRecord) -> dict:
             'prior': prior_to_json(img.prior), 'state': img.state.value,
             'n_map_matches': img.n_map_matches, 'steps_waited': img.steps_waited,
             'failed_at': img.failed_at, 'failed_reg': img.failed_reg,
-            'prior_outlier': img.prior_outlier, 'anchor': img.anchor,
+            'prior_outlier': img.prior_outlier, 'gps_outlier': img.gps_outlier,
+            'anchor': img.anchor,
             'T_rel': _arr(img.T_rel), 'cov_rel': _arr(img.cov_rel),
             'T_fixed': _arr(img.T_fixed), 'cov_fixed': _arr(img.cov_fixed)}
 
@@ -270,7 +271,8 @@ def _restore_image(s: MapState, n: int, im: dict, arr: _Arrays) -> ImageRecord:
                       int(im.get('failed_at', 0)), int(im.get('failed_reg', 0)),
                       bool(im.get('prior_outlier', False)), im.get('anchor'),
                       _from(im.get('T_rel')), _from(im.get('cov_rel')),
-                      _from(im.get('T_fixed')), _from(im.get('cov_fixed')))
+                      _from(im.get('T_fixed')), _from(im.get('cov_fixed')),
+                      bool(im.get('gps_outlier', False)))
     pf.terrain_sample(s, img)
     s.images[o.image_id] = img
     s.by_idx.append(img)

@@ -205,6 +205,8 @@ def prior_specs(s: MapState, img: ImageRecord, key: int, neighbors: List[ImageRe
                                                    'cov': cov.tolist()}))
     if p.gps_enu_m is not None and p.gps_sigma_m is not None:
         sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))
+        if img.gps_outlier:  # a multipath fix: its altitude only
+            sig = np.array([np.sqrt(GPS_XY_FREE_VAR_M2)] * 2 + [sig[2]])
         specs.append(FactorSpec('trans_prior', (key,),
                                 {'xyz': np.asarray(p.gps_enu_m, float).tolist(),
                                  'sigmas': sig.tolist()}))

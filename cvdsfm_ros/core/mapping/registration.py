@@ -122,28 +122,76 @@ def pnp(s: MapState, img: ImageRecord, q: np.ndarray, lm: np.ndarray):
 
 def prior_agrees(s: MapState, img: ImageRecord, T: np.ndarray, n_inliers: int,  # noqa: N803
                  res: StepResult) -> bool:
-    """Gate a PnP pose by the image's prior; PnP and GPS together overrule it.
+    """Gate a PnP pose by the image's prior; PnP and GPS, or PnP and the map, overrule it.
 
-    A pose with ``trust_pnp_inliers`` inliers or more that agrees with the image's GPS
-    registers, and its x/y/yaw prior (then the outlier) is left out; otherwise the
-    registration is rejected. (PnP alone does not overrule: where the map itself is off,
-    every prior would disagree and the map would lose its anchor.)
+    A pose with ``trust_pnp_inliers`` inliers or more registers, and its x/y/yaw prior (then
+    the outlier) is left out, when it agrees with the image's GPS, or when that GPS fix
+    stands out of the map around the image (:func:`gps_stands_out`: a multipath fix, and a
+    prior searched around it or made of it); the fix is then kept for the height only.
+    Otherwise the registration is rejected. (PnP alone does not overrule: where the map
+    itself is off, every prior would disagree and the map would lose its anchor. A young map
+    can put one image's PnP pose metres from where its neighbours say, which a sound prior
+    then contradicts; only a fix far beyond its sigma from its neighbours' counts.)
     """
     c = s.cfg
     d2 = pf.gate_d2(s, img, T)
     if d2 <= c.max_prior_mahalanobis_sq:
         return True
-    if c.trust_pnp_inliers and n_inliers >= c.trust_pnp_inliers and \
-            gps_agrees(s, img.prior, T):
-        LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
-                 'prior left out', img.obs.image_id, n_inliers, d2)
-        img.prior_outlier = True
-        return True
+    if c.trust_pnp_inliers and n_inliers >= c.trust_pnp_inliers:
+        if gps_agrees(s, img.prior, T):
+            LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
+                     'prior left out', img.obs.image_id, n_inliers, d2)
+            img.prior_outlier = True
+            return True
+        if gps_stands_out(s, img, T):
+            LOG.info('image %s: prior and GPS disagree with a PnP pose of %d inliers '
+                     '(d^2 = %.1f), the fix far from its neighbours\'; both left out',
+                     img.obs.image_id, n_inliers, d2)
+            img.prior_outlier = img.gps_outlier = True
+            return True
     LOG.info('image %s: PnP pose of %d inliers disagrees with the prior (d^2 = %.1f); '
              'rejected', img.obs.image_id, n_inliers, d2)
     s.num_rejected += 1
     res.rejected.append(img.obs.image_id)
     return False
+
+
+def _gps_xy(img: ImageRecord):
+    p = img.prior
+    if p.gps_enu_m is None or p.gps_sigma_m is None:
+        return None
+    sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))[:2]
+    return np.asarray(p.gps_enu_m, float)[:2], np.diag(sig ** 2)
+
+
+def gps_stands_out(s: MapState, img: ImageRecord, T: np.ndarray) -> bool:  # noqa: N803
+    """Whether the GPS fix of ``img`` disagrees with the map where ``img`` is.
+
+    Against each of the ``trust_map_neighbors`` registered images sharing most matches with
+    it (with a fix, their priors not overruled), the difference of the two fixes is compared
+    with the difference of their positions in the map (PnP for ``img``): the fix stands out
+    when the median squared Mahalanobis distance exceeds ``relative_gate_sq``. A map off as
+    a whole (shifted, turned, scaled a little) keeps the differences between near images.
+    """
+    want = s.cfg.trust_map_neighbors
+    mine = _gps_xy(img)
+    if want <= 0 or mine is None:
+        return False
+    nbs = sorted(s.tracks.neighbors.get(img.idx, {}).items(), key=lambda kv: (-kv[1], kv[0]))
+    d2 = []
+    for o, _ in nbs:
+        nb = s.by_idx[o]
+        if nb.state != REGISTERED or nb.prior is None or nb.prior_outlier or \
+                not s.graph.has(nb.key):
+            continue
+        theirs = _gps_xy(nb)
+        if theirs is None:
+            continue
+        r = (mine[0] - theirs[0]) - (T[:2, 3] - s.graph.pose(nb.key)[:2, 3])
+        d2.append(float(r @ np.linalg.solve(mine[1] + theirs[1], r)))
+        if len(d2) >= want:
+            break
+    return len(d2) >= want and float(np.median(d2)) > s.cfg.relative_gate_sq
 
 
 def gps_agrees(s: MapState, p: PriorObservation, T: np.ndarray) -> bool:  # noqa: N803

@@ -134,6 +134,7 @@ class ImageRecord:
     cov_rel: Optional[np.ndarray] = None  # and the PnP covariance of that (body frame)
     T_fixed: Optional[np.ndarray] = None  # noqa: N815 - PRIOR_ONLY (geo): solved alone
     cov_fixed: Optional[np.ndarray] = None  # its body-frame marginal
+    gps_outlier: bool = False  # its GPS fix disagrees with the map (held for its height only)
 
     @property
     def key(self) -> int:
