@@ -608,6 +608,8 @@ def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
             img = m.images[k]
             flags = (True, gps is bad_gps)
             assert (img.prior_outlier, img.gps_outlier) == flags, case
+            st = m.status()  # counted for the status and /diagnostics
+            assert st['priors_overruled'] >= 1 and st['gps_outliers'] == int(gps is bad_gps)
             assert np.linalg.norm(r.T_map_cam[:2, 3] - prob.T_gt[k][:2, 3]) < 1.0, case
             m.save(tmp_path / 'map')  # the flags persist: the prior stays out after a load
             loaded = Mapper.load(tmp_path / 'map').images[k]

@@ -690,7 +690,8 @@ class MapperNode(Node):
         values = {k: st.get(k) for k in ('received', 'registered', 'prior_only', 'localized',
                                          'waiting', 'landmarks', 'pieces', 'global_updates',
                                          'global_updates_behind_input', 'batch_updates',
-                                         'state', 'gps_fallbacks_waiting')}
+                                         'priors_overruled', 'gps_outliers', 'state',
+                                         'gps_fallbacks_waiting')}
         values.update(step_s=float(st.get('last_update_s', 0.0)),
                       inputs_queued=len(self._inbox), nav_late=self.nav_gate.late,
                       nav_covariance_inflated=self.nav_inflated,

@@ -473,6 +473,8 @@ class Mapper:
                 'merged_landmarks': s.num_merged, 'global_updates': s.graph.num_flushes,
                 'global_updates_behind_input': s.num_post_updates_left_out,
                 'batch_updates': s.graph.num_batch_updates,
+                'priors_overruled': sum(i.prior_outlier for i in s.by_idx),
+                'gps_outliers': sum(i.gps_outlier for i in s.by_idx),
                 'deferred_images': n_deferred, 'settled': not self.has_idle_work(),
                 'errors': self.num_errors,
                 'last_error': self.last_error, 'message': message,
