@@ -220,10 +220,10 @@ class MapperConfig:
     joint_marginals_growth: float = _f(0.25, 'that pass runs again once the poses in iSAM2 grew '
                                              'by this fraction since the last one (or after a '
                                              'rebuild, not a batch update); between passes a '
-                                             'pose keeps its last '
-                                             'marginal, or the covariance it had before joining '
-                                             'iSAM2 (both err on the large side; 0 = a pass '
-                                             'after every iSAM2 change)', 0.0, read_only=True)
+                                             'pose keeps its last marginal, or the covariance '
+                                             'it had before joining iSAM2 (both err on the '
+                                             'large side; 0 = a pass after every iSAM2 '
+                                             'change)', 0.0, read_only=True)
     joint_marginals_every_update_max_poses: int = _f(
         50, 'up to this many poses the pass runs after every iSAM2 change', 0, read_only=True)
     covariance_refresh_per_step: int = _f(2, 'cached marginals recomputed per step besides '

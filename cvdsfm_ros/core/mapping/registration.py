@@ -12,7 +12,7 @@ held. An image whose pose revisits a registered one is localized instead (:mod:`
 from __future__ import annotations
 
 import logging
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -156,12 +156,12 @@ def prior_agrees(s: MapState, img: ImageRecord, T: np.ndarray, n_inliers: int,  
     return False
 
 
-def _gps_xy(img: ImageRecord):
-    p = img.prior
+def _gps_xy(p: PriorObservation) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """Return a prior's GPS fix in x/y and its sigmas there, or None without a fix."""
     if p.gps_enu_m is None or p.gps_sigma_m is None:
         return None
     sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))[:2]
-    return np.asarray(p.gps_enu_m, float)[:2], np.diag(sig ** 2)
+    return np.asarray(p.gps_enu_m, float)[:2], sig
 
 
 def gps_stands_out(s: MapState, img: ImageRecord, T: np.ndarray) -> bool:  # noqa: N803
@@ -174,7 +174,7 @@ def gps_stands_out(s: MapState, img: ImageRecord, T: np.ndarray) -> bool:  # noq
     a whole (shifted, turned, scaled a little) keeps the differences between near images.
     """
     want = s.cfg.trust_map_neighbors
-    mine = _gps_xy(img)
+    mine = _gps_xy(img.prior)
     if want <= 0 or mine is None:
         return False
     nbs = sorted(s.tracks.neighbors.get(img.idx, {}).items(), key=lambda kv: (-kv[1], kv[0]))
@@ -184,11 +184,11 @@ def gps_stands_out(s: MapState, img: ImageRecord, T: np.ndarray) -> bool:  # noq
         if nb.state != REGISTERED or nb.prior is None or nb.prior_outlier or \
                 not s.graph.has(nb.key):
             continue
-        theirs = _gps_xy(nb)
+        theirs = _gps_xy(nb.prior)
         if theirs is None:
             continue
         r = (mine[0] - theirs[0]) - (T[:2, 3] - s.graph.pose(nb.key)[:2, 3])
-        d2.append(float(r @ np.linalg.solve(mine[1] + theirs[1], r)))
+        d2.append(float(np.sum(r ** 2 / (mine[1] ** 2 + theirs[1] ** 2))))
         if len(d2) >= want:
             break
     return len(d2) >= want and float(np.median(d2)) > s.cfg.relative_gate_sq
@@ -196,10 +196,10 @@ def gps_stands_out(s: MapState, img: ImageRecord, T: np.ndarray) -> bool:  # noq
 
 def gps_agrees(s: MapState, p: PriorObservation, T: np.ndarray) -> bool:  # noqa: N803
     """Whether a camera position lies within the gate of the prior's GPS (if it has one)."""
-    if p.gps_enu_m is None or p.gps_sigma_m is None:
+    fix = _gps_xy(p)
+    if fix is None:
         return False
-    sig = np.broadcast_to(np.asarray(p.gps_sigma_m, dtype=float), (3,))[:2]
-    d = (T[:2, 3] - np.asarray(p.gps_enu_m, float)[:2]) / sig
+    d = (T[:2, 3] - fix[0]) / fix[1]
     return float(d @ d) <= s.cfg.max_prior_mahalanobis_sq
 
 
