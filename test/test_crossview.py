@@ -1,5 +1,6 @@
 """Tests of the cross-view estimators, the learned model and ``cvdsfm locate``."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -188,20 +189,28 @@ def test_ground_pitch_argument_overrides_the_config(raster):
 
 @pytest.mark.parametrize('case', ['noise', 'wrong_place'])
 def test_ground_unrelated_content_is_no_estimate(raster, case):
-    """Check: ground unrelated content is no estimate."""
+    """Check: an image of noise, or a window that misses the camera, is no estimate.
+
+    Noise correlates nowhere better than the GPS window already says (its spread is as wide
+    as the window). A window that misses the camera can hold a look-alike: it is refused
+    where a distinct peak is asked for within GPS windows too (``window_min_peak_margin``;
+    off by default, as on the real dev set that refused half the right answers).
+    """
     hi = raster.crop((5.0, -5.0), (400, 400), m_per_px=0.25)
     img = render_ground(hi, 5.0, -5.0, math.radians(30.0), 2.0, math.radians(15.0), GROUND_K)
     gps = (5.0, -5.0)
+    cfg = GROUND_CFG
     if case == 'noise':
         img = (np.random.default_rng(1).random(img.shape) * 255).astype(np.uint8)
     else:
         gps = (-20.0, -30.0)  # the true position lies far outside the search window
+        cfg = dataclasses.replace(GROUND_CFG, window_min_peak_margin=0.08)
     tile = raster.crop(gps, (200, 200), m_per_px=0.5)
-    r = get_estimator('ground_bev_correlation', GROUND_CFG).estimate(
+    r = get_estimator('ground_bev_correlation', cfg).estimate(
         img, GROUND_K, tile, 'ground', gps_xy_m=gps, gps_sigma_m=3.0,
         heading_rad=math.radians(40.0), heading_sigma_rad=math.radians(10.0))
     assert not r.valid
-    assert 'peak' in r.reason
+    assert ('no narrower than the GPS' if case == 'noise' else 'not distinct') in r.reason
 
 
 def test_registry_errors():

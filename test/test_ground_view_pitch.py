@@ -92,8 +92,12 @@ def test_pipeline_gives_the_ground_estimator_tilt_and_height():
 def test_dev_set_ground_views_get_estimates_that_beat_gps():
     """Check: on the real set's 25 ground views, with GPS = truth + 3 m, through the pipeline.
 
-    Measured with this version: 13 of 25 with an estimate, median error 1.3 m where their GPS
-    is 3.6 m off (median). The old level, 1.6 m bird's-eye view gave none.
+    Each estimate is fused with its GPS as the mapper does (information-weighted); the fused
+    positions must beat the GPS and lie within their fused ellipses. Measured with this
+    version: 24 of 25 with an estimate, median error 1.39 m where their GPS is 3.89 m off;
+    fused RMS 2.04 m against the GPS's 4.22 m, 96% within 3 sigma. The version before, which
+    asked a distinct peak within the GPS window too: 13 of 25, median 1.3 m (the roads seen
+    along their length had no distinct peak). The old level, 1.6 m bird's-eye view gave none.
     """
     import cv2
 
@@ -103,11 +107,10 @@ def test_dev_set_ground_views_get_estimates_that_beat_gps():
     ds = load_dataset(shared_data('brighton_multialt_dev'))
     pipe = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(features='sift+nn'))
     rng = np.random.default_rng(0)
-    err, gps_err, n = [], [], 0
+    err, gps_err, fused, gps_all, d2 = [], [], [], [], []
     for f in ds.frames:
         if f.kind != 'ground':
             continue
-        n += 1
         gps = np.asarray(f.gt_enu_m, float) + rng.normal(0.0, 3.0, 3)
         img = cv2.imread(str(ds.image_path(f)))[..., ::-1].copy()
         est = pipe.cross_view(ImageInput(
@@ -115,12 +118,24 @@ def test_dev_set_ground_views_get_estimates_that_beat_gps():
             intrinsics=f.intrinsics, gps_enu_m=gps, gps_sigma_m=3.0, heading_rad=f.heading_rad,
             heading_sigma_rad=f.heading_sigma_rad, pitch_deg=f.pitch_deg, roll_deg=f.roll_deg,
             camera_height_m=f.camera_height_m))
+        truth = np.asarray(f.gt_enu_m[:2], float)
+        gps_all.append(float(np.hypot(*(gps[:2] - truth))))
+        xy, cov = gps[:2], np.eye(2) * 9.0
         if est is not None and est.valid:
-            err.append(float(np.hypot(est.x_m - f.gt_enu_m[0], est.y_m - f.gt_enu_m[1])))
-            gps_err.append(float(np.hypot(*(gps[:2] - f.gt_enu_m[:2]))))
-    assert n == 25
-    assert len(err) >= 10, f'{len(err)} of {n} ground views with an estimate'
+            err.append(float(np.hypot(est.x_m - truth[0], est.y_m - truth[1])))
+            gps_err.append(gps_all[-1])
+            info = np.linalg.inv(est.covariance[:2, :2])
+            cov = np.linalg.inv(info + np.eye(2) / 9.0)
+            xy = cov @ (info @ np.array([est.x_m, est.y_m]) + gps[:2] / 9.0)
+        d = xy - truth
+        fused.append(float(np.hypot(*d)))
+        d2.append(float(d @ np.linalg.solve(cov, d)))
+    assert len(gps_all) == 25
+    assert len(err) >= 20, f'{len(err)} of 25 ground views with an estimate'
     assert np.median(err) <= 2.0 and np.median(err) < 0.75 * np.median(gps_err), (err, gps_err)
+    rms = float(np.sqrt(np.mean(np.square(fused))))
+    assert rms < 0.6 * float(np.sqrt(np.mean(np.square(gps_all)))), (fused, gps_all)
+    assert np.mean(np.array(d2) < 11.8) >= 0.88, d2  # 3 sigma in 2-D: 98.9%
 
 
 def test_an_unmeasured_pitch_makes_only_the_shorter_view():

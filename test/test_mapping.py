@@ -833,6 +833,15 @@ def test_setting_overrides_are_typed_and_checked(capsys):
     # the CLI stops before loading anything, naming the setting
     assert main(['run', 'no_such_world', '--out', 'unused', '--set', 'mapping.nope=1']) == 2
     assert 'nope' in capsys.readouterr().err
+    # the cross-view estimators' settings, under the node parameters' prefixes
+    from cvdsfm_ros.cli.run import component_configs
+    got = component_configs(['crossview.ground.window_min_peak_margin=0.05',
+                             'crossview.aerial.min_inliers=30'])
+    assert got['crossview.ground'].window_min_peak_margin == 0.05
+    assert got['crossview.aerial'].min_inliers == 30
+    assert main(['run', 'no_such_world', '--out', 'unused', '--set',
+                 'crossview.ground.nope=1']) == 2
+    assert 'nope' in capsys.readouterr().err
 
 
 def test_joint_pose_marginals_landmarks_in_chunks(full_run):

@@ -76,16 +76,22 @@ def add_settings_argument(parser: argparse.ArgumentParser) -> None:
                         + ', e.g. mapping.global_update_fraction=0')
 
 
-OVERRIDE_SECTIONS = ('mapping', 'features', 'pairs')  # the node parameters' prefixes
+# the node parameters' prefixes
+OVERRIDE_SECTIONS = ('mapping', 'features', 'pairs', 'crossview.aerial', 'crossview.ground')
 
 
 def component_configs(items) -> dict:
-    """Build the mapper, feature and pair configs from ``--set`` items (CliError when bad)."""
+    """Build the mapper, feature, pair and cross-view configs from ``--set`` items.
+
+    Raises CliError naming a bad item.
+    """
     from cvdsfm_ros.core import config as cfgmod
+    from cvdsfm_ros.core.crossview.config import AerialConfig, GroundConfig
     from cvdsfm_ros.core.features import FeatureConfig
     from cvdsfm_ros.core.features.config import PairConfig
     from cvdsfm_ros.core.mapping import MapperConfig
-    classes = dict(zip(OVERRIDE_SECTIONS, (MapperConfig, FeatureConfig, PairConfig)))
+    classes = dict(zip(OVERRIDE_SECTIONS, (MapperConfig, FeatureConfig, PairConfig,
+                                           AerialConfig, GroundConfig)))
     try:
         values = cfgmod.parse_overrides(items, classes)
         return {name: cls(**values[name]) for name, cls in classes.items()}
@@ -208,7 +214,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         pipe = LocalizationPipeline(ds.frame, raster, cfg, feature_config=configs['features'],
                                     pair_config=configs['pairs'],
-                                    mapper_config=configs['mapping'])
+                                    mapper_config=configs['mapping'],
+                                    crossview_config={'aerial': configs['crossview.aerial'],
+                                                      'ground': configs['crossview.ground']})
     except TerrainError as e:
         raise CliError(str(e)) from None
     args.out.mkdir(parents=True, exist_ok=True)

@@ -70,8 +70,9 @@ class GroundConfig:
     pitch_deg: float = _f(0.0, 'camera pitch, positive looking down', -45.0, 89.0)
     bev_range_m: float = _f(20.0, 'farthest ground distance projected into the BEV',
                             2.0, 500.0)
-    bev_short_range_m: float = _f(12.0, 'shorter BEV, tried beside bev_range_m (the more distinct '
-                                  'peak wins), alone when the pitch is not measured; 0: off',
+    bev_short_range_m: float = _f(12.0, 'shorter BEV, tried beside bev_range_m (the smaller '
+                                  'x/y covariance wins), alone when the pitch is not '
+                                  'measured; 0: off',
                                   0.0, 500.0)
     bev_near_m: float = _f(2.0, 'nearest ground distance projected', 0.0, 100.0)
     yaw_step_deg: float = _f(2.0, 'yaw search step', 0.1, 45.0)
@@ -84,7 +85,11 @@ class GroundConfig:
     blur_px: float = _f(1.0, 'Gaussian blur before gradients, pixels', 0.0, 10.0)
     temperature: float = _f(0.03, 'softmax temperature on NCC scores', 1e-4, 1.0)
     min_peak_ncc: float = _f(0.4, 'lower best NCC: no confident estimate', -1.0, 1.0)
-    min_peak_margin: float = _f(0.08, 'best minus best-elsewhere NCC needed', 0.0, 2.0)
+    min_peak_margin: float = _f(0.08, 'best minus best-elsewhere NCC needed by a search over the '
+                                'whole raster (no position)', 0.0, 2.0)
+    window_min_peak_margin: float = _f(0.0, 'the same within a GPS window, where the estimate is '
+                                       'fused with the GPS: a repeated pattern widens its '
+                                       'covariance instead', 0.0, 2.0)
     exclusion_radius_m: float = _f(3.0, 'second peak searched beyond this distance',
                                    0.1, 100.0)
     exclusion_yaw_deg: float = _f(20.0, '... or beyond this yaw difference', 1.0, 180.0)

@@ -6,8 +6,11 @@ plane (camera height and pitch known) as a north-up bird's-eye view (BEV) at the
 resolution, and its masked normalized cross-correlation (intensity and gradient magnitude)
 with the satellite tile is computed over the translation window given by the GPS sigma. The
 score volume becomes a distribution by a softmax with a temperature; its weighted moments
-give mean and covariance. A peak that is not distinct (best minus the best score elsewhere
-below a margin) gives "no confident estimate" rather than a wrong small covariance.
+give mean and covariance. Searched over a whole raster (no position), a peak that is not
+distinct (best minus the best score elsewhere below a margin) gives "no confident estimate"
+rather than a Gaussian over scattered peaks. Within a GPS window the estimate is fused with
+the GPS downstream, so a flat or repeated pattern (a road seen along its length) only widens
+its covariance, along the road, and it still says where across the road the camera is.
 """
 
 from __future__ import annotations
@@ -126,6 +129,11 @@ def masked_ncc(search: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np.nd
     return np.clip(ncc, -1.0, 1.0)
 
 
+def _spread(est: CrossViewEstimate) -> float:
+    """Return the determinant of an estimate's x/y covariance (smaller: it says more)."""
+    return float(np.linalg.det(np.asarray(est.covariance, float)[:2, :2]))
+
+
 class GroundBevEstimator:
     """Training-free ground-image estimator (BEV + dense correlation)."""
 
@@ -155,8 +163,8 @@ class GroundBevEstimator:
         for range_m in self.ranges_m(measured):
             est = self._estimate_range(image, intrinsics, tile, range_m, gps_xy_m, gps_sigma_m,
                                        heading_rad, heading_sigma_rad, altitude_m, pitch_rad)
-            if best is None or (est.valid and (not best.valid or est.extras.get('margin', 0.0)
-                                               > best.extras.get('margin', 0.0))):
+            if best is None or (est.valid and (not best.valid or
+                                               _spread(est) < _spread(best))):
                 best = est
         return best
 
@@ -232,7 +240,8 @@ class GroundBevEstimator:
             return CrossViewEstimate.invalid('bird\'s-eye view is empty (camera height / '
                                              'pitch / intrinsics?)', NAME)
         vol = np.stack(scores)  # (yaw, dy, dx)
-        est = self._summarize(vol, yaws, region.shape, (r0, c0), half, tile)
+        est = self._summarize(vol, yaws, (r0, c0), half, tile,
+                              sg if gps_xy_m is not None else None)
         est.extras['bev_range_m'] = float(range_m)
         return est
 
@@ -250,7 +259,9 @@ class GroundBevEstimator:
         n = int(math.ceil(half_w / step))
         return float(heading_rad) + step * np.arange(-n, n + 1)
 
-    def _summarize(self, vol, yaws, region_shape, origin, half, tile) -> CrossViewEstimate:
+    def _summarize(self, vol, yaws, origin, half, tile,
+                   window_sigma_m: Optional[float]) -> CrossViewEstimate:
+        """Turn the score volume into an estimate (``window_sigma_m``: the GPS window's)."""
         cfg = self.config
         s = tile.m_per_px
         k = int(np.argmax(vol))
@@ -268,10 +279,11 @@ class GroundBevEstimator:
         if best < cfg.min_peak_ncc:
             return CrossViewEstimate.invalid(f'correlation peak {best:.2f} < '
                                              f'{cfg.min_peak_ncc}', NAME, extras=extras)
-        if margin < cfg.min_peak_margin:
+        windowed = window_sigma_m is not None
+        need = cfg.window_min_peak_margin if windowed else cfg.min_peak_margin
+        if margin < need:
             return CrossViewEstimate.invalid(f'correlation peak not distinct (margin '
-                                             f'{margin:.3f} < {cfg.min_peak_margin})', NAME,
-                                             extras=extras)
+                                             f'{margin:.3f} < {need})', NAME, extras=extras)
         w = np.exp((vol - best) / cfg.temperature)
         w /= w.sum()
         # East of every column and north of every row of the camera pixel in the tile
@@ -296,8 +308,14 @@ class GroundBevEstimator:
         step = math.radians(cfg.yaw_step_deg)
         cov += np.diag([s * s / 12 + cfg.sigma_floor_xy_m ** 2] * 2
                        + [step * step / 12 + cfg.sigma_floor_yaw_rad ** 2])
+        narrow_m = math.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[0]), 0.0))
+        extras['narrowest_sigma_m'] = narrow_m
+        if windowed and narrow_m >= window_sigma_m:
+            return CrossViewEstimate.invalid(
+                f'correlation no narrower than the GPS (sigma {narrow_m:.1f} m >= '
+                f'{window_sigma_m:.1f} m in every direction)', NAME, extras=extras)
         peak_mass = float(w[~far].sum())
-        conf = min(1.0, margin / (2 * cfg.min_peak_margin)) * peak_mass
+        conf = min(1.0, margin / max(2 * cfg.min_peak_margin, _EPS)) * peak_mass
         extras['peak_mass'] = peak_mass
         return CrossViewEstimate(valid=True, x_m=mx, y_m=my,
                                  yaw_rad=wrap_angle(float(yaws[yi]) + myaw), covariance=cov,
