@@ -193,15 +193,18 @@ def test_dev_set_drone_estimates_agree_with_the_measured_tilt():
     more than ``max_tilt_error_deg`` from it is refused. Before, low_drone_012 got a 13-inlier
     homography with no camera pose in it, 7.9 m off with a 0.51 m sigma, and low_drone_006 one
     tilted 13 deg from its gimbal, 4.9 m off; measured with this version: 16 of 20 answer, all
-    within 2.2 m.
+    within 2.2 m. (The homography alone: the bird's-eye fallback is the next test's.)
     """
     import cv2
 
     from cvdsfm_ros.core.dataset_io import load_dataset
     from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
 
+    from cvdsfm_ros.core.crossview.config import AerialConfig
+
     ds = load_dataset(shared_data('brighton_multialt_dev'), gps='gt', gps_noise_m=3.0, seed=0)
-    pipe = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(features='sift+nn'))
+    pipe = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(features='sift+nn'),
+                                crossview_config={'aerial': AerialConfig(bev_fallback_range_m=0)})
     got = {}
     for f in ds.frames:
         if not f.name.startswith('low_drone'):
@@ -221,3 +224,50 @@ def test_dev_set_drone_estimates_agree_with_the_measured_tilt():
     valid = {k: v for k, v in got.items() if isinstance(v, tuple)}
     assert len(valid) >= 14, got
     assert all(m2 < 11.8 and e < 3.0 for e, m2 in valid.values()), got  # 3 sigma in 2-D
+
+
+def test_dev_set_drones_without_a_homography_get_a_birds_eye_estimate():
+    """Check: a drone view the homography gives no estimate for is correlated as a BEV.
+
+    Its gimbal tilt and height above the ground are measured (the rendered low drones), so
+    its bird's-eye view is made as a ground view's and correlated within its GPS window.
+    Measured with this version (GPS truth + 3 m, seed 0): of the six low drones without a
+    homography estimate five answer, median 1.5 m where their GPS is 4.5 m off; one
+    (low_drone_016) 4.5 m off at 5.7 sigma. Before, all six went on with their GPS.
+    """
+    import cv2
+
+    from cvdsfm_ros.core.crossview.config import AerialConfig
+    from cvdsfm_ros.core.dataset_io import load_dataset
+    from cvdsfm_ros.core.pipeline import ImageInput, LocalizationPipeline, PipelineConfig
+
+    ds = load_dataset(shared_data('brighton_multialt_dev'), gps='gt', gps_noise_m=3.0, seed=0)
+    pipe = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(features='sift+nn'))
+    off = LocalizationPipeline(ds.frame, str(ds.ortho_path), PipelineConfig(features='sift+nn'),
+                               crossview_config={'aerial': AerialConfig(bev_fallback_range_m=0)})
+    err, gps_err, d2, n = [], [], [], 0
+    for f in ds.frames:
+        if not f.name.startswith('low_drone'):
+            continue
+        img = cv2.imread(str(ds.image_path(f)))[..., ::-1].copy()
+        item = ImageInput(
+            image_id=f.name, vehicle=f.vehicle, kind=f.kind, stamp_ns=f.stamp_ns, image=img,
+            intrinsics=f.intrinsics, gps_enu_m=f.gps_enu_m, gps_sigma_m=3.0,
+            heading_rad=f.heading_rad, altitude_agl_m=f.altitude_agl_m, pitch_deg=f.pitch_deg,
+            roll_deg=f.roll_deg)
+        est = pipe.cross_view(item)
+        if 'homography' not in est.extras:  # the homography answered: the test above
+            continue
+        n += 1
+        assert not off.cross_view(item).valid
+        if est.valid:
+            assert est.estimator == 'ground_bev_correlation'
+            d = np.array([est.x_m, est.y_m]) - f.gt_enu_m[:2]
+            err.append(float(np.hypot(*d)))
+            gps_err.append(float(np.hypot(*(f.gps_enu_m[:2] - f.gt_enu_m[:2]))))
+            d2.append(float(d @ np.linalg.solve(est.covariance[:2, :2], d)))
+        else:
+            assert 'bird\'s-eye view' in est.reason
+    assert n >= 4 and len(err) >= 4, (n, err)
+    assert np.median(err) <= 2.0 and np.median(err) < 0.6 * np.median(gps_err), (err, gps_err)
+    assert np.mean(np.array(d2) < 11.8) >= 0.75, d2  # 3 sigma in 2-D

@@ -18,7 +18,8 @@ from typing import Callable, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from cvdsfm_ros.core.crossview.config import AerialConfig
+from cvdsfm_ros.core.crossview.config import AerialConfig, GroundConfig
+from cvdsfm_ros.core.crossview.ground import GroundBevEstimator
 from cvdsfm_ros.core.crossview.types import CrossViewEstimate, CrossViewError, wrap_angle
 from cvdsfm_ros.core.tiles import Tile
 from cvdsfm_ros.core.types import Intrinsics, yaw_of_rotation
@@ -262,6 +263,7 @@ class AerialHomographyEstimator:
         self._match = matcher
         self._tile_cache = None
         self.backend = backend
+        self._bev: Optional[GroundBevEstimator] = None  # the fallback, made when first needed
 
     def estimate(self, image: np.ndarray, intrinsics: Optional[Intrinsics], tile: Tile,
                  kind: str = 'aerial', gps_xy_m=None, gps_sigma_m: Optional[float] = None,
@@ -275,8 +277,30 @@ class AerialHomographyEstimator:
         A measured pitch (``pitch_rad`` below the horizon with ``pitch_measured``: gimbal,
         IMU) is the first rectification tilt tried, and a homography whose camera tilt is more
         than ``max_tilt_error_deg`` from it is refused; otherwise the tilt comes from the
-        homography alone.
+        homography alone. Where the homography gives no estimate and the tilt and the height
+        above the ground are measured, the image's bird's-eye view is correlated with the tile
+        within its GPS window, as a ground view's is (``bev_fallback_range_m``).
         """
+        est = self._homography(image, intrinsics, tile, gps_xy_m, gps_sigma_m, heading_rad,
+                               altitude_m, pitch_rad, pitch_measured)
+        rng = self.config.bev_fallback_range_m
+        if est.valid or rng <= 0 or not pitch_measured or pitch_rad is None or \
+                not altitude_m or altitude_m <= 0 or gps_xy_m is None:
+            return est
+        if self._bev is None:
+            self._bev = GroundBevEstimator(GroundConfig(bev_range_m=rng, bev_short_range_m=0.0,
+                                                        bev_near_m=0.0))
+        bev = self._bev.estimate(image, intrinsics, tile, kind, gps_xy_m=gps_xy_m,
+                                 gps_sigma_m=gps_sigma_m, heading_rad=heading_rad,
+                                 heading_sigma_rad=heading_sigma_rad, altitude_m=altitude_m,
+                                 pitch_rad=pitch_rad, pitch_measured=True)
+        bev.extras['homography'] = est.reason
+        if not bev.valid:
+            bev.reason = f'{est.reason}; bird\'s-eye view: {bev.reason}'
+        return bev
+
+    def _homography(self, image, intrinsics, tile, gps_xy_m, gps_sigma_m, heading_rad,
+                    altitude_m, pitch_rad, pitch_measured) -> CrossViewEstimate:
         cfg = self.config
         name = f'{NAME}/{self.backend}'
         if image is None or image.ndim != 3 or image.shape[2] != 3:

@@ -59,6 +59,11 @@ class AerialConfig:
     confidence_inliers: float = _f(40.0, 'inlier count giving confidence 1 - 1/e', 1.0, 1e4)
     default_altitude_m: float = _f(40.0, 'altitude above ground when none is given',
                                    1.0, 10000.0)
+    bev_fallback_range_m: float = _f(30.0, 'an image the homography gives no estimate for, '
+                                     'with a measured tilt and height above the ground, is '
+                                     'correlated as a bird\'s-eye view (a ground view\'s '
+                                     'estimator) out to this ground distance; 0: off',
+                                     0.0, 500.0)
 
 
 @dataclass(frozen=True)
