@@ -6,6 +6,7 @@ said: on the real multi-altitude set, whose ground cameras look 15-25 deg down, 
 for none of the 25 ground views.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -233,7 +234,8 @@ def test_dev_set_drones_without_a_homography_get_a_birds_eye_estimate():
     its bird's-eye view is made as a ground view's and correlated within its GPS window.
     Measured with this version (GPS truth + 3 m, seed 0): of the six low drones without a
     homography estimate five answer, median 1.5 m where their GPS is 4.5 m off; one
-    (low_drone_016) 4.5 m off at 5.7 sigma. Before, all six went on with their GPS.
+    (low_drone_016) 4.5 m off at 5.7 sigma. Before, all six went on with their GPS. Without
+    GPS such a view is searched over the whole raster (a distinct peak asked there).
     """
     import cv2
 
@@ -256,6 +258,8 @@ def test_dev_set_drones_without_a_homography_get_a_birds_eye_estimate():
             heading_rad=f.heading_rad, altitude_agl_m=f.altitude_agl_m, pitch_deg=f.pitch_deg,
             roll_deg=f.roll_deg)
         est = pipe.cross_view(item)
+        if f.name == 'low_drone_011.jpg':
+            truth_011 = f.gt_enu_m[:2]
         if 'homography' not in est.extras:  # the homography answered: the test above
             continue
         n += 1
@@ -268,6 +272,12 @@ def test_dev_set_drones_without_a_homography_get_a_birds_eye_estimate():
             d2.append(float(d @ np.linalg.solve(est.covariance[:2, :2], d)))
         else:
             assert 'bird\'s-eye view' in est.reason
+        if f.name == 'low_drone_011.jpg':  # without GPS: searched over the whole raster
+            alone = pipe.cross_view(dataclasses.replace(item, gps_enu_m=None, gps_sigma_m=None))
     assert n >= 4 and len(err) >= 4, (n, err)
     assert np.median(err) <= 2.0 and np.median(err) < 0.6 * np.median(gps_err), (err, gps_err)
     assert np.mean(np.array(d2) < 11.8) >= 0.75, d2  # 3 sigma in 2-D
+    # measured: 0.7 m off without GPS (before, no estimate)
+    assert alone.valid, alone.reason
+    d = np.array([alone.x_m, alone.y_m]) - truth_011
+    assert np.hypot(*d) < 2.0 and d @ np.linalg.solve(alone.covariance[:2, :2], d) < 11.8

@@ -279,13 +279,14 @@ class AerialHomographyEstimator:
         than ``max_tilt_error_deg`` from it is refused; otherwise the tilt comes from the
         homography alone. Where the homography gives no estimate and the tilt and the height
         above the ground are measured, the image's bird's-eye view is correlated with the tile
-        within its GPS window, as a ground view's is (``bev_fallback_range_m``).
+        as a ground view's is (``bev_fallback_range_m``): within its GPS window, or without a
+        position over the whole tile.
         """
         est = self._homography(image, intrinsics, tile, gps_xy_m, gps_sigma_m, heading_rad,
                                altitude_m, pitch_rad, pitch_measured)
         rng = self.config.bev_fallback_range_m
         if est.valid or rng <= 0 or not pitch_measured or pitch_rad is None or \
-                not altitude_m or altitude_m <= 0 or gps_xy_m is None:
+                not altitude_m or altitude_m <= 0:
             return est
         if self._bev is None:
             self._bev = GroundBevEstimator(GroundConfig(bev_range_m=rng, bev_short_range_m=0.0,
