@@ -37,7 +37,7 @@ class MapperConfig:
     min_correspondences: int = _f(20, '2D-3D correspondences to try PnP', 6)
     max_prior_mahalanobis_sq: float = _f(25.0, 'reject a PnP pose whose x/y/yaw disagrees '
                                                'with the prior beyond this squared distance', 1.0)
-    trust_pnp_inliers: int = _f(80, 'a PnP pose with this many inliers that agrees with the '
+    trust_pnp_inliers: int = _f(40, 'a PnP pose with this many inliers that agrees with the '
                                     'image GPS registers even when the cross-view prior '
                                     'disagrees; that prior is left out (0 = never)', 0)
     trust_map_neighbors: int = _f(3, 'a PnP pose with trust_pnp_inliers inliers also '
