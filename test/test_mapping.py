@@ -599,7 +599,8 @@ def test_strong_pnp_overrules_a_wrong_prior(tmp_path):
                                                    (100, 0, bad_gps, False)):
         p.gps_enu_m = gps
         p.gps_sigma_m = None if gps is None else np.full(3, 1.5)
-        m = Mapper(MapperConfig(trust_pnp_inliers=trust, trust_map_neighbors=neighbors))
+        m = Mapper(MapperConfig(trust_pnp_inliers=trust, trust_map_pnp_inliers=trust,
+                                trust_map_neighbors=neighbors))
         feed(m, prob)
         r = m.poses(with_covariance=False)[k]
         case = (trust, neighbors, None if gps is None else gps[0])

@@ -231,7 +231,8 @@ def test_a_mapper_behind_its_input_waits_longer_for_a_global_update():
 
 # ---------------------------------------------------------------- prior gate
 def _gate_state(**config):
-    s = MapState(MapperConfig(**{'trust_pnp_inliers': 40, **config}))
+    s = MapState(MapperConfig(**{'trust_pnp_inliers': 40, 'trust_map_pnp_inliers': 40,
+                                 **config}))
     o = ImageObservation('a', 'car0', GROUND, 1, None, 640, 480, np.zeros((0, 2)))
     img = ImageRecord(0, o, s.cameras.for_image(o))
     img.prior = PriorObservation('a', 10.0, 5.0, 0.3, np.diag([1.0, 1.0, np.radians(3) ** 2]),

@@ -40,12 +40,14 @@ class MapperConfig:
     trust_pnp_inliers: int = _f(40, 'a PnP pose with this many inliers that agrees with the '
                                     'image GPS registers even when the cross-view prior '
                                     'disagrees; that prior is left out (0 = never)', 0)
-    trust_map_neighbors: int = _f(3, 'a PnP pose with trust_pnp_inliers inliers also '
+    trust_map_neighbors: int = _f(3, 'a PnP pose with trust_map_pnp_inliers inliers also '
                                      'overrules a prior and a GPS fix that disagree with it '
                                      'where the fix stands out of the map (a multipath fix): '
                                      'compared with this many registered images that share '
                                      'most matches with it, the difference of their fixes '
                                      'disagrees with that of their poses (0 = never)', 0)
+    trust_map_pnp_inliers: int = _f(100, 'PnP inliers needed to overrule a fix that stands '
+                                         'out of the map (trust_map_neighbors; 0 = never)', 0)
     relative_gate_sq: float = _f(9.21, 'squared Mahalanobis distance (x/y, median over those '
                                        'images) beyond which a fix stands out (chi-square, '
                                        '2 DoF, 99%)', 0.0)

@@ -125,9 +125,10 @@ def prior_agrees(s: MapState, img: ImageRecord, T: np.ndarray, n_inliers: int,  
     """Gate a PnP pose by the image's prior; PnP and GPS, or PnP and the map, overrule it.
 
     A pose with ``trust_pnp_inliers`` inliers or more registers, and its x/y/yaw prior (then
-    the outlier) is left out, when it agrees with the image's GPS, or when that GPS fix
-    stands out of the map around the image (:func:`gps_stands_out`: a multipath fix, and a
-    prior searched around it or made of it); the fix is then kept for the height only.
+    the outlier) is left out, when it agrees with the image's GPS; one with
+    ``trust_map_pnp_inliers`` when that GPS fix stands out of the map around the image
+    (:func:`gps_stands_out`: a multipath fix, and a prior searched around it or made of it);
+    the fix is then kept for the height only.
     Otherwise the registration is rejected. (PnP alone does not overrule: where the map
     itself is off, every prior would disagree and the map would lose its anchor. A young map
     can put one image's PnP pose metres from where its neighbours say, which a sound prior
@@ -137,12 +138,13 @@ def prior_agrees(s: MapState, img: ImageRecord, T: np.ndarray, n_inliers: int,  
     d2 = pf.gate_d2(s, img, T)
     if d2 <= c.max_prior_mahalanobis_sq:
         return True
-    if c.trust_pnp_inliers and n_inliers >= c.trust_pnp_inliers:
-        if gps_agrees(s, img.prior, T):
-            LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
-                     'prior left out', img.obs.image_id, n_inliers, d2)
-            img.prior_outlier = True
-            return True
+    if c.trust_pnp_inliers and n_inliers >= c.trust_pnp_inliers and \
+            gps_agrees(s, img.prior, T):
+        LOG.info('image %s: prior disagrees with a PnP pose of %d inliers (d^2 = %.1f); '
+                 'prior left out', img.obs.image_id, n_inliers, d2)
+        img.prior_outlier = True
+        return True
+    if c.trust_map_pnp_inliers and n_inliers >= c.trust_map_pnp_inliers:
         if gps_stands_out(s, img, T):
             LOG.info('image %s: prior and GPS disagree with a PnP pose of %d inliers '
                      '(d^2 = %.1f), the fix far from its neighbours\'; both left out',
