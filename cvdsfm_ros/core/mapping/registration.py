@@ -144,13 +144,13 @@ def prior_agrees(s: MapState, img: ImageRecord, T: np.ndarray, n_inliers: int,  
                  'prior left out', img.obs.image_id, n_inliers, d2)
         img.prior_outlier = True
         return True
-    if c.trust_map_pnp_inliers and n_inliers >= c.trust_map_pnp_inliers:
-        if gps_stands_out(s, img, T):
-            LOG.info('image %s: prior and GPS disagree with a PnP pose of %d inliers '
-                     '(d^2 = %.1f), the fix far from its neighbours\'; both left out',
-                     img.obs.image_id, n_inliers, d2)
-            img.prior_outlier = img.gps_outlier = True
-            return True
+    if c.trust_map_pnp_inliers and n_inliers >= c.trust_map_pnp_inliers and \
+            gps_stands_out(s, img, T):
+        LOG.info('image %s: prior and GPS disagree with a PnP pose of %d inliers '
+                 '(d^2 = %.1f), the fix far from its neighbours\'; both left out',
+                 img.obs.image_id, n_inliers, d2)
+        img.prior_outlier = img.gps_outlier = True
+        return True
     LOG.info('image %s: PnP pose of %d inliers disagrees with the prior (d^2 = %.1f); '
              'rejected', img.obs.image_id, n_inliers, d2)
     s.num_rejected += 1
